@@ -1,0 +1,445 @@
+"""Per-modality encoders: ResNet-18 (any input channels, feature-map output), spatial softmax
+keypoints, 1x1-convolution tokens with 2-D sinusoidal positions, and a torchvision-format weight
+loader.
+
+All images are NHWC float arrays. Layers compute in a configurable ``dtype`` with float32
+parameters. Norm types (``norm=``):
+
+* ``"frozen_bn"``: BatchNorm with fixed statistics and affine (ACT, as torchvision's
+  FrozenBatchNorm2d in DETR/LeRobot); stored as :class:`policies.base.Buffer` and *folded into the
+  preceding convolution's kernel* (``W * s``, then ``+ b``), so it costs nothing at run time.
+* ``"bn"``: trainable BatchNorm (``train=True`` uses batch statistics and updates the running
+  ``nnx.BatchStat`` with momentum 0.1 as torch does).
+* ``"group"``: GroupNorm with ``channels // 16`` groups (LeRobot's Diffusion replacement for BN).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from policies.base import Buffer, unknown
+
+NORMS = ("frozen_bn", "bn", "group")
+_BN_EPS = 1e-5
+
+
+def _kaiming_fan_out(key, shape):
+    """torchvision's conv init: kaiming normal, fan_out, relu gain (HWIO kernel)."""
+    kh, kw, _, cout = shape
+    return jax.random.normal(key, shape, jnp.float32) * math.sqrt(2.0 / (kh * kw * cout))
+
+
+class Conv2d(nnx.Module):
+    """NHWC 2-D convolution with explicit symmetric padding (matches PyTorch at any stride).
+
+    Kernel is HWIO ``(k, k, c_in, c_out)``.
+    """
+
+    def __init__(self, c_in, c_out, k, stride=1, padding=0, *, bias=False, rngs, dtype=None):
+        self.kernel = nnx.Param(_kaiming_fan_out(rngs.params(), (k, k, c_in, c_out)))
+        self.bias = nnx.Param(jnp.zeros((c_out,), jnp.float32)) if bias else None
+        self.stride = stride
+        self.padding = padding
+        self.dtype = dtype or jnp.float32
+
+    def apply(self, x, kernel, bias=None):
+        """Convolution with a given (possibly BN-folded) kernel and bias."""
+        p = self.padding
+        y = jax.lax.conv_general_dilated(
+            x.astype(self.dtype),
+            kernel.astype(self.dtype),
+            window_strides=(self.stride, self.stride),
+            padding=((p, p), (p, p)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+        if bias is not None:
+            y = y + bias.astype(self.dtype)
+        return y
+
+    def __call__(self, x):
+        return self.apply(x, self.kernel[...], None if self.bias is None else self.bias[...])
+
+
+class FrozenBatchNorm(nnx.Module):
+    """BatchNorm with fixed scale, shift and statistics (all :class:`Buffer`)."""
+
+    def __init__(self, c):
+        self.scale = Buffer(jnp.ones((c,), jnp.float32))
+        self.bias = Buffer(jnp.zeros((c,), jnp.float32))
+        self.mean = Buffer(jnp.zeros((c,), jnp.float32))
+        self.var = Buffer(jnp.ones((c,), jnp.float32))
+
+    def folded(self):
+        """``(s, b)`` with ``bn(x) = s * x + b`` per channel."""
+        s = self.scale[...] * jax.lax.rsqrt(self.var[...] + _BN_EPS)
+        return s, self.bias[...] - self.mean[...] * s
+
+    def __call__(self, x, train=False):
+        s, b = self.folded()
+        return x * s.astype(x.dtype) + b.astype(x.dtype)
+
+
+class BatchNorm(nnx.Module):
+    """Trainable BatchNorm over the last axis (torch semantics: momentum 0.1, eps 1e-5, running
+    variance updated with the unbiased batch variance)."""
+
+    def __init__(self, c, momentum=0.1):
+        self.scale = nnx.Param(jnp.ones((c,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((c,), jnp.float32))
+        self.mean = nnx.BatchStat(jnp.zeros((c,), jnp.float32))
+        self.var = nnx.BatchStat(jnp.ones((c,), jnp.float32))
+        self.momentum = momentum
+
+    def __call__(self, x, train=False):
+        if train:
+            xf = x.astype(jnp.float32)
+            axes = tuple(range(x.ndim - 1))
+            mean = xf.mean(axes)
+            var = jnp.square(xf - mean).mean(axes)
+            n = math.prod(x.shape[:-1])
+            m = self.momentum
+            self.mean[...] = (1 - m) * self.mean[...] + m * jax.lax.stop_gradient(mean)
+            unbiased = var * n / max(n - 1, 1)
+            self.var[...] = (1 - m) * self.var[...] + m * jax.lax.stop_gradient(unbiased)
+        else:
+            mean, var = self.mean[...], self.var[...]
+        s = self.scale[...] * jax.lax.rsqrt(var + _BN_EPS)
+        b = self.bias[...] - mean * s
+        return x * s.astype(x.dtype) + b.astype(x.dtype)
+
+
+class GroupNorm(nnx.Module):
+    """GroupNorm over the last (channel) axis, statistics in float32."""
+
+    def __init__(self, c, groups, eps=1e-5):
+        if c % groups:
+            raise ValueError(f"GroupNorm: channels {c} not divisible by groups {groups}")
+        self.scale = nnx.Param(jnp.ones((c,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((c,), jnp.float32))
+        self.groups = groups
+        self.eps = eps
+
+    def __call__(self, x, train=False):
+        shape = x.shape
+        xg = x.astype(jnp.float32).reshape(*shape[:-1], self.groups, shape[-1] // self.groups)
+        axes = tuple(range(1, xg.ndim - 2)) + (xg.ndim - 1,)
+        mean = xg.mean(axes, keepdims=True)
+        var = jnp.square(xg - mean).mean(axes, keepdims=True)
+        y = ((xg - mean) * jax.lax.rsqrt(var + self.eps)).reshape(shape)
+        return (y * self.scale[...] + self.bias[...]).astype(x.dtype)
+
+
+def make_norm(norm: str, c: int):
+    """A norm layer of type ``norm`` for ``c`` channels."""
+    if norm == "frozen_bn":
+        return FrozenBatchNorm(c)
+    if norm == "bn":
+        return BatchNorm(c)
+    if norm == "group":
+        return GroupNorm(c, max(1, c // 16))
+    raise unknown("norm", norm, NORMS)
+
+
+class ConvNorm(nnx.Module):
+    """Conv (no bias) followed by a norm; a frozen BN is folded into the kernel."""
+
+    def __init__(self, c_in, c_out, k, stride, padding, norm, *, rngs, dtype):
+        self.conv = Conv2d(c_in, c_out, k, stride, padding, rngs=rngs, dtype=dtype)
+        self.bn = make_norm(norm, c_out)
+
+    def __call__(self, x, train=False):
+        if isinstance(self.bn, FrozenBatchNorm):
+            s, b = self.bn.folded()
+            return self.conv.apply(x, self.conv.kernel[...] * s, b)
+        return self.bn(self.conv(x), train)
+
+
+class BasicBlock(nnx.Module):
+    """torchvision BasicBlock: conv3x3-norm-relu-conv3x3-norm + (downsampled) identity, relu."""
+
+    def __init__(self, c_in, c_out, stride, norm, *, rngs, dtype):
+        self.c1 = ConvNorm(c_in, c_out, 3, stride, 1, norm, rngs=rngs, dtype=dtype)
+        self.c2 = ConvNorm(c_out, c_out, 3, 1, 1, norm, rngs=rngs, dtype=dtype)
+        if stride != 1 or c_in != c_out:
+            self.down = ConvNorm(c_in, c_out, 1, stride, 0, norm, rngs=rngs, dtype=dtype)
+        else:
+            self.down = None
+
+    def __call__(self, x, train=False):
+        y = jax.nn.relu(self.c1(x, train))
+        y = self.c2(y, train)
+        idn = x if self.down is None else self.down(x, train)
+        return jax.nn.relu(y + idn)
+
+
+def max_pool_3x3_s2(x):
+    """PyTorch MaxPool2d(3, stride=2, padding=1) on NHWC (padding with -inf)."""
+    return jax.lax.reduce_window(
+        x,
+        jnp.array(-jnp.inf, x.dtype),
+        jax.lax.max,
+        (1, 3, 3, 1),
+        (1, 2, 2, 1),
+        ((0, 0), (1, 1), (1, 1), (0, 0)),
+    )
+
+
+class ResNet18(nnx.Module):
+    """ResNet-18 trunk (no avgpool / fc) with ``in_channels`` inputs.
+
+    ``__call__(x (B, H, W, in_channels), train=False) -> (B, ceil(H/32), ceil(W/32), 512)``.
+    Parameter count without ``fc``: 11,176,512 for 3 input channels (conv + norm affines).
+    """
+
+    out_channels = 512
+    stride = 32
+
+    def __init__(self, in_channels=3, norm="frozen_bn", *, rngs: nnx.Rngs, dtype=jnp.float32):
+        if norm not in NORMS:
+            raise unknown("norm", norm, NORMS)
+        if in_channels < 1:
+            raise ValueError(f"in_channels must be >= 1, got {in_channels}")
+        self.in_channels = in_channels
+        self.norm = norm
+        self.stem = ConvNorm(in_channels, 64, 7, 2, 3, norm, rngs=rngs, dtype=dtype)
+        blocks = []
+        c_in = 64
+        for i, c in enumerate((64, 128, 256, 512)):
+            stride = 1 if i == 0 else 2
+            blocks.append(BasicBlock(c_in, c, stride, norm, rngs=rngs, dtype=dtype))
+            blocks.append(BasicBlock(c, c, 1, norm, rngs=rngs, dtype=dtype))
+            c_in = c
+        self.blocks = nnx.List(blocks)
+
+    def __call__(self, x, train=False):
+        if x.shape[-1] != self.in_channels:
+            raise ValueError(
+                f"ResNet18 expects {self.in_channels} input channels (NHWC), got shape {x.shape}"
+            )
+        x = jax.nn.relu(self.stem(x, train))
+        x = max_pool_3x3_s2(x)
+        for blk in self.blocks:
+            x = blk(x, train)
+        return x
+
+
+# --------------------------------------------------------------------------------------------
+# torchvision-format weights
+# --------------------------------------------------------------------------------------------
+
+
+def _torch_names(model: ResNet18):
+    """Yields ``(torch prefix, ConvNorm)`` pairs in torchvision's naming."""
+    yield "conv1", "bn1", model.stem
+    for i, blk in enumerate(model.blocks):
+        pre = f"layer{i // 2 + 1}.{i % 2}"
+        yield f"{pre}.conv1", f"{pre}.bn1", blk.c1
+        yield f"{pre}.conv2", f"{pre}.bn2", blk.c2
+        if blk.down is not None:
+            yield f"{pre}.downsample.0", f"{pre}.downsample.1", blk.down
+
+
+def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
+    """Reads a torchvision state dict saved as ``.npz`` or ``.safetensors`` (no torch needed).
+
+    Convert a ``.pth`` once with torch:
+    ``np.savez(f, **{k: v.numpy() for k, v in torch.load(p).items()})``.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"weights file {str(path)!r} does not exist")
+    if path.suffix == ".npz":
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}
+    if path.suffix == ".safetensors":
+        from safetensors.numpy import load_file
+
+        return load_file(str(path))
+    raise ValueError(f"weights file {str(path)!r}: expected a .npz or .safetensors file")
+
+
+def load_torchvision_resnet18(
+    model: ResNet18, state_dict: Mapping[str, Any] | str | Path, strict: bool = True
+) -> ResNet18:
+    """Copies torchvision ResNet-18 weights into ``model`` in place (``fc.*`` is ignored).
+
+    Conv kernels OIHW -> HWIO (transpose (2, 3, 1, 0)). With ``in_channels != 3`` the stem
+    kernel is not loaded (it keeps its random init) unless the file's stem matches.
+
+    Args:
+        model: the ResNet18 to fill.
+        state_dict: ``{name: array}`` (numpy or anything np.asarray accepts) or a file path.
+        strict: raise on a missing key (otherwise it is skipped).
+
+    Returns:
+        ``model``.
+    """
+    if isinstance(state_dict, str | Path):
+        state_dict = load_state_dict(state_dict)
+    sd = {k: np.asarray(v, np.float32) for k, v in state_dict.items()}
+
+    def get(k):
+        if k not in sd:
+            if strict:
+                raise ValueError(f"state dict is missing key {k!r}")
+            return None
+        return sd[k]
+
+    for conv_name, bn_name, cn in _torch_names(model):
+        w = get(f"{conv_name}.weight")
+        if w is not None:
+            w = w.transpose(2, 3, 1, 0)
+            if w.shape != cn.conv.kernel[...].shape:
+                if conv_name == "conv1":
+                    w = None  # different in_channels: keep the random stem
+                else:
+                    raise ValueError(
+                        f"{conv_name}.weight has HWIO shape {w.shape}, expected "
+                        f"{cn.conv.kernel[...].shape}"
+                    )
+            if w is not None:
+                cn.conv.kernel[...] = jnp.asarray(w)
+        fields = {"weight": "scale", "bias": "bias"}
+        if not isinstance(cn.bn, GroupNorm):
+            fields.update({"running_mean": "mean", "running_var": "var"})
+        for tk, attr in fields.items():
+            v = get(f"{bn_name}.{tk}")
+            if v is not None:
+                getattr(cn.bn, attr)[...] = jnp.asarray(v)
+    return model
+
+
+# --------------------------------------------------------------------------------------------
+# Feature-map heads
+# --------------------------------------------------------------------------------------------
+
+
+class Linear(nnx.Module):
+    """Dense layer computing in ``dtype`` (torch-style uniform init)."""
+
+    def __init__(self, d_in, d_out, *, rngs, bias=True, dtype=jnp.float32):
+        bound = 1.0 / math.sqrt(d_in)
+        self.kernel = nnx.Param(
+            jax.random.uniform(rngs.params(), (d_in, d_out), jnp.float32, -bound, bound)
+        )
+        self.bias = (
+            nnx.Param(jax.random.uniform(rngs.params(), (d_out,), jnp.float32, -bound, bound))
+            if bias
+            else None
+        )
+        self.dtype = dtype
+
+    def __call__(self, x):
+        y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
+        if self.bias is not None:
+            y = y + self.bias[...].astype(self.dtype)
+        return y
+
+
+class SpatialSoftmax(nnx.Module):
+    """Keypoints from a feature map (Levine et al.; LeRobot's Diffusion/VQ-BeT head).
+
+    A 1x1 conv maps C channels to ``num_kp`` maps; each map is softmaxed over its H*W locations and
+    the expected (x, y) position on a [-1, 1] grid is returned.
+
+    ``__call__(x (B, H, W, C)) -> (B, num_kp, 2)`` with (x, y) order.
+    """
+
+    def __init__(self, c_in, num_kp=32, *, rngs, dtype=jnp.float32):
+        self.proj = Conv2d(c_in, num_kp, 1, bias=True, rngs=rngs, dtype=dtype)
+        self.num_kp = num_kp
+
+    def __call__(self, x):
+        b, h, w, _ = x.shape
+        logits = self.proj(x).astype(jnp.float32).reshape(b, h * w, self.num_kp)
+        p = jax.nn.softmax(logits, axis=1)
+        gx, gy = jnp.meshgrid(jnp.linspace(-1, 1, w), jnp.linspace(-1, 1, h))
+        grid = jnp.stack([gx.ravel(), gy.ravel()], axis=-1)  # (H*W, 2)
+        return jnp.einsum("bnk,nc->bkc", p, grid)
+
+
+def sinusoidal_2d(h: int, w: int, dim: int, temperature: float = 10_000.0) -> jax.Array:
+    """DETR/ACT 2-D sinusoidal positions, ``(h * w, dim)`` in row-major (y, x) order.
+
+    The first ``dim/2`` features encode y, the rest x; positions 1..n are normalized to
+    ``(0, 2 pi]`` and each half interleaves sin (even) and cos (odd) features.
+    """
+    if dim % 4:
+        raise ValueError(f"sinusoidal_2d needs dim divisible by 4, got {dim}")
+    half = dim // 2
+    y = jnp.arange(1, h + 1, dtype=jnp.float32) / (h + 1e-6) * 2 * jnp.pi
+    x = jnp.arange(1, w + 1, dtype=jnp.float32) / (w + 1e-6) * 2 * jnp.pi
+    inv = temperature ** (2 * (jnp.arange(half) // 2) / half)
+
+    def enc(p):  # (n,) -> (n, half)
+        a = p[:, None] / inv
+        return jnp.where(jnp.arange(half) % 2 == 0, jnp.sin(a), jnp.cos(a))
+
+    ey = jnp.broadcast_to(enc(y)[:, None, :], (h, w, half))
+    ex = jnp.broadcast_to(enc(x)[None, :, :], (h, w, half))
+    return jnp.concatenate([ey, ex], axis=-1).reshape(h * w, dim)
+
+
+def sinusoidal_1d(n: int, dim: int) -> jax.Array:
+    """Fixed 1-D sinusoidal positions ``(n, dim)`` (Attention Is All You Need)."""
+    pos = jnp.arange(n, dtype=jnp.float32)[:, None]
+    i = jnp.arange(dim)
+    angle = pos / (10_000.0 ** (2 * (i // 2) / dim))
+    return jnp.where(i % 2 == 0, jnp.sin(angle), jnp.cos(angle))
+
+
+class ConvTokens(nnx.Module):
+    """1x1 convolution from a feature map to a token sequence plus its 2-D positions.
+
+    ``__call__(x (B, h, w, C)) -> (tokens (B, h*w, dim), positions (h*w, dim))``.
+    """
+
+    def __init__(self, c_in, dim, *, rngs, dtype=jnp.float32):
+        self.proj = Conv2d(c_in, dim, 1, bias=True, rngs=rngs, dtype=dtype)
+        self.dim = dim
+
+    def __call__(self, x):
+        b, h, w, _ = x.shape
+        tok = self.proj(x).reshape(b, h * w, self.dim)
+        return tok, sinusoidal_2d(h, w, self.dim)
+
+
+# --------------------------------------------------------------------------------------------
+# Observation -> encoder inputs
+# --------------------------------------------------------------------------------------------
+
+
+#: Input channels of each visual modality's encoder.
+def modality_channels(key: str, n_map_channels: int = 4) -> int:
+    """Encoder input channels for a visual obs key."""
+    return {"rgb": 3, "spatial_map": n_map_channels, "spectrogram": 1}[key]
+
+
+def as_images(key: str, x: jax.Array) -> jax.Array:
+    """Reshapes an observation to a stack of NHWC images.
+
+    Args:
+        key: ``rgb`` (B, T, n_cams, H, W, 3), ``spatial_map`` (B, T, H, W, N) or
+            ``spectrogram`` (B, T, H, W).
+
+    Returns:
+        (B, T, V, H, W, C) with V = n_cams for rgb and 1 otherwise.
+    """
+    if key == "rgb":
+        return x
+    if key == "spatial_map":
+        return x[:, :, None]
+    if key == "spectrogram":
+        return x[:, :, None, :, :, None]
+    raise unknown("visual obs key", key, ("rgb", "spatial_map", "spectrogram"))
+
+
+VISUAL_KEYS = ("rgb", "spatial_map", "spectrogram")
