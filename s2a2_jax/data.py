@@ -1,0 +1,546 @@
+"""Demonstration datasets: parallel expert collection, an on-disk format, a windowed sampler.
+
+On-disk format (one folder per task and resolution, ``<data_dir>/<task>_<size>px``)::
+
+    dataset.json            format, version, task, resolution, field specs, per-episode records
+                            (seed, length, sound id, source positions, success), failed count
+    stats.npz               normalization statistics (mean/std/min/max of state and action,
+                            per-channel mean/std of the images), computed once after collection
+    episodes/000017/        one folder per stored (successful) episode, written under a temporary
+                            name and renamed into place, so a killed run never leaves a partial one
+        state.npy           float32 (T, 9)          memory-mapped on load
+        action.npy          float32 (T, 9)          memory-mapped on load
+        source_pos.npy      float32 (T, 3)
+        source_active.npy   bool (T,)
+        rgb.chk             uint8 (T, 2, H, W, 3)   chunked: one zlib-compressed frame per chunk
+        spatial_map.chk     uint8 (T, H, W, N)      map quantized to 0..255 (maps are in [0, 1])
+        spectrogram.chk     uint8 (T, H, W)         quantized likewise
+
+A ``.chk`` file is ``b"S2A2CHK1"``, an 8-byte little-endian header length, a JSON header (dtype,
+shape, rows per chunk, codec, byte offset, length and CRC-32 of every chunk), then the chunks. Each
+chunk is read on its own (random access, no full load), so training streams datasets far larger
+than RAM; rendered frames compress well (flat shading). ``benchmarks/collect.py`` reports the
+bytes per step, and so the size of the paper's largest setting (200 episodes x 700 steps, two
+224 px cameras, 4-channel map and spectrogram).
+
+Collection resumes: episode ``i`` always uses ``fold_in(key, i)``; ``dataset.json`` records how many
+attempts are done, and an episode folder without its record (killed between rename and record) is
+adopted or discarded by comparing with the record of attempts.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import struct
+import threading
+import zlib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT = "s2a2-dataset"
+VERSION = 1
+CHUNK_MAGIC = b"S2A2CHK1"
+#: Fields stored per step, their dtype, and whether they use the chunked codec.
+STEP_FIELDS = {
+    "state": ("float32", False),
+    "action": ("float32", False),
+    "source_pos": ("float32", False),
+    "source_active": ("bool", False),
+    "rgb": ("uint8", True),
+    "spatial_map": ("uint8", True),
+    "spectrogram": ("uint8", True),
+}
+#: Observation keys of the policy contract and the stored field each comes from.
+OBS_KEYS = ("rgb", "spatial_map", "spectrogram", "state")
+
+
+class DatasetError(ValueError):
+    """A dataset on disk is missing, corrupted, truncated or of another task / resolution."""
+
+
+# --------------------------------------------------------------------------------------------
+# Chunked arrays
+# --------------------------------------------------------------------------------------------
+
+
+def write_chunked(path: Path, array: np.ndarray, rows_per_chunk: int = 1, level: int = 1) -> None:
+    """Writes ``array`` as a chunked file, compressed row-block by row-block, atomically."""
+    array = np.ascontiguousarray(array)
+    if array.ndim < 1:
+        raise ValueError(f"chunked arrays need at least one axis, got shape {array.shape}")
+    blobs, offsets, lengths, crcs = [], [], [], []
+    pos = 0
+    for start in range(0, max(1, array.shape[0]), rows_per_chunk):
+        raw = array[start : start + rows_per_chunk].tobytes()
+        blob = zlib.compress(raw, level)
+        blobs.append(blob)
+        offsets.append(pos)
+        lengths.append(len(blob))
+        crcs.append(zlib.crc32(blob))
+        pos += len(blob)
+    header = json.dumps(
+        {
+            "dtype": array.dtype.str,
+            "shape": list(array.shape),
+            "rows_per_chunk": rows_per_chunk,
+            "codec": "zlib",
+            "offsets": offsets,
+            "lengths": lengths,
+            "crc32": crcs,
+        }
+    ).encode()
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(CHUNK_MAGIC)
+        f.write(struct.pack("<Q", len(header)))
+        f.write(header)
+        for b in blobs:
+            f.write(b)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class ChunkedArray:
+    """Read-only random access to a ``.chk`` file; rows are decompressed on demand.
+
+    Raises:
+        DatasetError: the file is missing, not a chunk file, truncated, or a chunk fails its CRC.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise DatasetError(f"{self.path}: missing chunk file")
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as f:
+            magic = f.read(8)
+            if magic != CHUNK_MAGIC:
+                raise DatasetError(f"{self.path}: not an S2A2 chunk file (bad magic {magic!r})")
+            raw_len = f.read(8)
+            if len(raw_len) != 8:
+                raise DatasetError(f"{self.path}: truncated header")
+            (hlen,) = struct.unpack("<Q", raw_len)
+            raw = f.read(hlen)
+            if len(raw) != hlen:
+                raise DatasetError(f"{self.path}: truncated header ({len(raw)} of {hlen} bytes)")
+        try:
+            h = json.loads(raw)
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{self.path}: corrupted header ({e})") from None
+        self._data_start = 16 + hlen
+        self.dtype = np.dtype(h["dtype"])
+        self.shape = tuple(h["shape"])
+        self.rows_per_chunk = int(h["rows_per_chunk"])
+        self._offsets = h["offsets"]
+        self._lengths = h["lengths"]
+        self._crc = h["crc32"]
+        need = self._data_start + (self._offsets[-1] + self._lengths[-1] if self._offsets else 0)
+        if size < need:
+            raise DatasetError(
+                f"{self.path}: truncated: {size} bytes on disk, the header promises {need}"
+            )
+        self._row_shape = self.shape[1:]
+        self._lock = threading.Lock()
+        self._cache: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def _chunk(self, c: int) -> np.ndarray:
+        with self._lock:
+            hit = self._cache.get(c)
+        if hit is not None:
+            return hit
+        with open(self.path, "rb") as f:
+            f.seek(self._data_start + self._offsets[c])
+            blob = f.read(self._lengths[c])
+        if len(blob) != self._lengths[c] or zlib.crc32(blob) != self._crc[c]:
+            raise DatasetError(f"{self.path}: chunk {c} is corrupted (CRC mismatch or short read)")
+        arr = np.frombuffer(zlib.decompress(blob), dtype=self.dtype).reshape(-1, *self._row_shape)
+        with self._lock:
+            if len(self._cache) > 8:
+                self._cache.clear()
+            self._cache[c] = arr
+        return arr
+
+    def rows(self, idx: np.ndarray) -> np.ndarray:
+        """Rows ``idx`` (any integer array) as one array of shape ``idx.shape + row_shape``."""
+        idx = np.asarray(idx)
+        flat = idx.reshape(-1)
+        if flat.size and (flat.min() < 0 or flat.max() >= self.shape[0]):
+            raise IndexError(f"{self.path}: row index out of range [0, {self.shape[0]})")
+        out = np.empty((flat.size, *self._row_shape), self.dtype)
+        for j, i in enumerate(flat):
+            c, r = divmod(int(i), self.rows_per_chunk)
+            out[j] = self._chunk(c)[r]
+        return out.reshape(*idx.shape, *self._row_shape)
+
+    def read_all(self) -> np.ndarray:
+        """The whole array (for tests and small datasets)."""
+        return np.concatenate([self._chunk(c) for c in range(len(self._offsets))])[: self.shape[0]]
+
+
+# --------------------------------------------------------------------------------------------
+# Episodes and the dataset folder
+# --------------------------------------------------------------------------------------------
+
+
+def quantize01(x) -> np.ndarray:
+    """Maps values in [0, 1] to uint8 0..255 (clipped)."""
+    return np.round(np.clip(np.asarray(x, np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def dequantize01(x) -> np.ndarray:
+    """Inverse of :func:`quantize01` (float32 in [0, 1])."""
+    return np.asarray(x, np.float32) / 255.0
+
+
+def dataset_dir(data_dir: str | os.PathLike, task: str, image_size: int) -> Path:
+    """The folder of the dataset for ``task`` at ``image_size`` px."""
+    return Path(data_dir) / f"{task}_{image_size}px"
+
+
+def _atomic_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serializable: {type(o)}")
+
+
+def write_episode(root: Path, index: int, steps: dict[str, np.ndarray]) -> Path:
+    """Writes one episode folder atomically (temporary folder, then rename)."""
+    missing = [k for k in STEP_FIELDS if k not in steps]
+    if missing:
+        raise ValueError(f"episode {index} lacks fields {missing}")
+    final = root / "episodes" / f"{index:06d}"
+    tmp = root / "episodes" / f".tmp-{index:06d}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for name, (dtype, chunked) in STEP_FIELDS.items():
+        arr = np.asarray(steps[name]).astype(dtype, copy=False)
+        if chunked:
+            write_chunked(tmp / f"{name}.chk", arr)
+        else:
+            np.save(tmp / f"{name}.npy", arr)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    return final
+
+
+class Dataset:
+    """A dataset folder opened for reading (arrays are memory-mapped or chunk-read on demand).
+
+    Args:
+        root: the dataset folder.
+        task: if given, the dataset must be of this task.
+        image_size: if given, the dataset must have this resolution.
+
+    Raises:
+        DatasetError: naming the file and the problem (missing, corrupted, other task or size).
+    """
+
+    def __init__(self, root, task: str | None = None, image_size: int | None = None):
+        self.root = Path(root)
+        meta_path = self.root / "dataset.json"
+        if not meta_path.is_file():
+            raise DatasetError(f"{meta_path}: no dataset here (run --stage collect first)")
+        try:
+            self.meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{meta_path}: corrupted ({e})") from None
+        if self.meta.get("format") != FORMAT:
+            raise DatasetError(
+                f"{meta_path}: not an S2A2 dataset (format {self.meta.get('format')})"
+            )
+        if self.meta.get("version") != VERSION:
+            raise DatasetError(
+                f"{meta_path}: format version {self.meta.get('version')}, expected {VERSION}"
+            )
+        if task is not None and self.meta["task"] != task:
+            raise DatasetError(
+                f"{meta_path}: dataset of task {self.meta['task']!r}, but task {task!r} was asked"
+            )
+        if image_size is not None and self.meta["image_size"] != image_size:
+            raise DatasetError(
+                f"{meta_path}: dataset at {self.meta['image_size']} px, but {image_size} px was "
+                "asked (collect again at that size)"
+            )
+        self.episodes = list(self.meta["episodes"])
+        if not self.episodes:
+            raise DatasetError(f"{meta_path}: the dataset holds no successful episode")
+        self._arrays: list[dict[str, Any]] = []
+        for ep in self.episodes:
+            d = self.root / "episodes" / f"{ep['index']:06d}"
+            arrs: dict[str, Any] = {}
+            for name, (_dtype, chunked) in STEP_FIELDS.items():
+                if chunked:
+                    arrs[name] = ChunkedArray(d / f"{name}.chk")
+                else:
+                    p = d / f"{name}.npy"
+                    if not p.is_file():
+                        raise DatasetError(f"{p}: missing")
+                    try:
+                        arrs[name] = np.load(p, mmap_mode="r")
+                    except (ValueError, OSError) as e:
+                        raise DatasetError(f"{p}: unreadable or truncated ({e})") from None
+                n = len(arrs[name])
+                if n != ep["length"]:
+                    raise DatasetError(
+                        f"{d / name}: {n} steps stored, the record says {ep['length']} "
+                        "(truncated or mixed-up file)"
+                    )
+            self._arrays.append(arrs)
+        self.stats = load_stats(self.root)
+
+    @property
+    def task(self) -> str:
+        return self.meta["task"]
+
+    @property
+    def image_size(self) -> int:
+        return self.meta["image_size"]
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def episode(self, i: int) -> dict[str, np.ndarray]:
+        """All steps of stored episode ``i`` (maps and spectrograms dequantized to float32)."""
+        a = self._arrays[i]
+        out = {}
+        for name, (_d, chunked) in STEP_FIELDS.items():
+            v = a[name].read_all() if chunked else np.asarray(a[name])
+            if name in ("spatial_map", "spectrogram"):
+                v = dequantize01(v)
+            out[name] = v
+        return out
+
+    def lengths(self) -> np.ndarray:
+        return np.array([ep["length"] for ep in self.episodes])
+
+
+# --------------------------------------------------------------------------------------------
+# Normalization statistics
+# --------------------------------------------------------------------------------------------
+
+
+def compute_stats(ds_root: Path, episodes: list[dict], max_image_samples: int = 256) -> dict:
+    """Mean/std/min/max of state and action over every step, per-channel image mean/std."""
+    states, actions = [], []
+    rgb_sum = np.zeros(3)
+    rgb_sq = np.zeros(3)
+    n_px = 0
+    rng = np.random.default_rng(0)
+    for ep in episodes:
+        d = ds_root / "episodes" / f"{ep['index']:06d}"
+        states.append(np.load(d / "state.npy"))
+        actions.append(np.load(d / "action.npy"))
+        rgb = ChunkedArray(d / "rgb.chk")
+        k = min(len(rgb), max(1, max_image_samples // max(1, len(episodes))))
+        frames = rgb.rows(rng.choice(len(rgb), size=k, replace=False)).astype(np.float64) / 255.0
+        rgb_sum += frames.reshape(-1, 3).sum(0)
+        rgb_sq += (frames.reshape(-1, 3) ** 2).sum(0)
+        n_px += frames.reshape(-1, 3).shape[0]
+    s = np.concatenate(states)
+    a = np.concatenate(actions)
+    rgb_mean = rgb_sum / n_px
+    rgb_std = np.sqrt(np.maximum(rgb_sq / n_px - rgb_mean**2, 1e-12))
+
+    def block(x):
+        return {
+            "mean": x.mean(0).astype(np.float32),
+            "std": x.std(0).astype(np.float32),
+            "min": x.min(0).astype(np.float32),
+            "max": x.max(0).astype(np.float32),
+        }
+
+    return {
+        "state": block(s),
+        "action": block(a),
+        "rgb": {"mean": rgb_mean.astype(np.float32), "std": rgb_std.astype(np.float32)},
+    }
+
+
+def save_stats(root: Path, stats: dict) -> None:
+    flat = {f"{k}/{s}": v for k, d in stats.items() for s, v in d.items()}
+    tmp = root / "stats.tmp.npz"
+    np.savez(tmp, **flat)
+    os.replace(tmp, root / "stats.npz")
+
+
+def load_stats(root: Path) -> dict:
+    p = Path(root) / "stats.npz"
+    if not p.is_file():
+        raise DatasetError(f"{p}: missing normalization statistics (collection did not finish)")
+    try:
+        with np.load(p) as z:
+            out: dict[str, dict[str, np.ndarray]] = {}
+            for k in z.files:
+                a, b = k.split("/")
+                out.setdefault(a, {})[b] = z[k]
+    except (ValueError, OSError, KeyError) as e:
+        raise DatasetError(f"{p}: unreadable ({e})") from None
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Sampler
+# --------------------------------------------------------------------------------------------
+
+
+def window_indices(
+    t: np.ndarray, length: np.ndarray, n_obs: int, horizon: int, exec_start: int = 0
+):
+    """Observation-history and action-chunk indices for steps ``t`` of episodes of ``length``.
+
+    Observation indices ``t - n_obs + 1 .. t`` are clamped at 0; action indices
+    ``t - exec_start .. t - exec_start + horizon - 1`` (the policy contract: ``actions[:, h]`` is
+    the action at ``t_last_obs - exec_start + h``) are clamped to ``[0, length - 1]`` and flagged
+    as padding past the end of the episode (indices before its start repeat the first action and
+    are not padding, as in LeRobot).
+
+    Returns:
+        (obs_idx (B, n_obs), act_idx (B, horizon), action_is_pad (B, horizon) bool).
+    """
+    t = np.asarray(t)[:, None]
+    length = np.asarray(length)[:, None]
+    obs_idx = np.maximum(t + np.arange(-n_obs + 1, 1)[None], 0)
+    raw = t - exec_start + np.arange(horizon)[None]
+    return obs_idx, np.clip(raw, 0, length - 1), raw >= length
+
+
+class Sampler:
+    """Random (episode, step) windows as policy batches, prepared on host threads.
+
+    Each batch is ``{"obs": {...}, "actions": (B, horizon, 9), "action_is_pad": (B, horizon)}``
+    with observation arrays of shape (B, n_obs, ...): ``rgb`` float32 in [0, 1]
+    (B, n_obs, 2, H, W, 3),
+    ``spatial_map`` float32 (B, n_obs, H, W, N), ``spectrogram`` float32 (B, n_obs, H, W),
+    ``state`` float32 (B, n_obs, 9). Normalization is the policy's business (stats in
+    ``dataset.stats``).
+
+    Args:
+        dataset: an open :class:`Dataset`.
+        obs_keys: which observation keys to produce (the policy condition's).
+        batch_size, n_obs, horizon: batch shape.
+        seed: sampling seed (same seed, same batch sequence).
+        prefetch: batches prepared ahead on ``workers`` threads.
+    """
+
+    def __init__(
+        self,
+        dataset: Dataset,
+        obs_keys,
+        batch_size: int,
+        n_obs: int,
+        horizon: int,
+        seed: int = 0,
+        prefetch: int = 4,
+        workers: int = 2,
+        exec_start: int = 0,
+    ):
+        bad = [k for k in obs_keys if k not in OBS_KEYS]
+        if bad:
+            raise ValueError(f"unknown observation keys {bad}; valid: {OBS_KEYS}")
+        if batch_size < 1 or n_obs < 1 or horizon < 1:
+            raise ValueError(
+                f"batch_size, n_obs, horizon must be >= 1: {batch_size, n_obs, horizon}"
+            )
+        self.ds = dataset
+        self.obs_keys = tuple(obs_keys)
+        self.batch_size, self.n_obs, self.horizon = batch_size, n_obs, horizon
+        self.seed = seed
+        self.exec_start = exec_start
+        self._lengths = dataset.lengths()
+        self._cum = np.concatenate([[0], np.cumsum(self._lengths)])
+        self.prefetch, self.workers = prefetch, workers
+
+    @property
+    def n_steps(self) -> int:
+        """Total stored steps (sampling is uniform over them)."""
+        return int(self._cum[-1])
+
+    def batch(self, i: int) -> dict:
+        """Batch number ``i`` (deterministic in ``seed`` and ``i``)."""
+        rng = np.random.default_rng([self.seed, i])
+        flat = rng.integers(0, self.n_steps, size=self.batch_size)
+        ep = np.searchsorted(self._cum, flat, side="right") - 1
+        t = flat - self._cum[ep]
+        obs_idx, act_idx, pad = window_indices(
+            t, self._lengths[ep], self.n_obs, self.horizon, self.exec_start
+        )
+        obs: dict[str, list] = {k: [] for k in self.obs_keys}
+        actions = []
+        for b in range(self.batch_size):
+            arrs = self.ds._arrays[ep[b]]
+            for k in self.obs_keys:
+                src = arrs[k]
+                v = src.rows(obs_idx[b]) if isinstance(src, ChunkedArray) else src[obs_idx[b]]
+                if k in ("spatial_map", "spectrogram"):
+                    v = dequantize01(v)
+                elif k == "rgb":
+                    v = np.asarray(v, np.float32) / 255.0
+                obs[k].append(np.asarray(v))
+            actions.append(np.asarray(arrs["action"][act_idx[b]]))
+        return {
+            "obs": {k: np.stack(v) for k, v in obs.items()},
+            "actions": np.stack(actions).astype(np.float32),
+            "action_is_pad": pad,
+        }
+
+    def iterate(self, start: int = 0, stop: int | None = None) -> Iterator[dict]:
+        """Batches ``start, start + 1, ...`` prepared ahead on background threads."""
+        stop_flag = threading.Event()
+        counter = {"next": start}
+        lock = threading.Lock()
+        results: dict[int, dict] = {}
+        cond = threading.Condition()
+
+        def work():
+            while not stop_flag.is_set():
+                with lock:
+                    i = counter["next"]
+                    if stop is not None and i >= stop:
+                        return
+                    counter["next"] = i + 1
+                try:
+                    b = self.batch(i)
+                except Exception as e:  # surfaced in the consumer
+                    b = e
+                with cond:
+                    while len(results) >= self.prefetch + self.workers and not stop_flag.is_set():
+                        cond.wait(0.1)
+                    results[i] = b
+                    cond.notify_all()
+
+        threads = [threading.Thread(target=work, daemon=True) for _ in range(self.workers)]
+        for th in threads:
+            th.start()
+        i = start
+        try:
+            while stop is None or i < stop:
+                with cond:
+                    while i not in results:
+                        cond.wait(0.1)
+                    b = results.pop(i)
+                    cond.notify_all()
+                if isinstance(b, Exception):
+                    raise b
+                yield b
+                i += 1
+        finally:
+            stop_flag.set()
