@@ -29,7 +29,11 @@ Config (a frozen ``dataclasses.dataclass(frozen=True, kw_only=True)`` subclass o
 * Derived: ``cfg.obs_keys`` (the observation keys the condition uses, in
   :data:`OBS_KEY_ORDER` order), ``cfg.uses(key)``.
 * Methods: ``cfg.create(key) -> model`` (an ``nnx.Module``), ``cfg.fake_batch(batch_size, key)``,
-  ``cfg.fake_obs(batch_size, key)``, ``cfg.validate_batch(batch)``, ``cfg.with_norm_stats(s)``.
+  ``cfg.fake_obs(batch_size, key)``, ``cfg.validate_batch(batch)``, ``cfg.with_norm_stats(s)``,
+  and the executed-step pair ``cfg.exec_init(obs) -> state`` /
+  ``cfg.exec_step(model, state, obs, key) -> (state, action (B, d_action))`` (single-step obs
+  ``{key: (B, ...)}``, normalized units; the base class uses the action queue, ACT overrides
+  it with temporal ensembling).
 * Presets: a class method ``presets() -> {name: {field: value}}`` with at least ``paper``,
   ``tiny``, ``quick`` and ``ci``; build with ``Cls.from_preset(preset, condition, **overrides)``
   (what ``policies.config`` calls).
@@ -550,6 +554,16 @@ class PolicyConfig:
     def create(self, key: jax.Array) -> nnx.Module:
         """Builds the model with parameters drawn from ``key``."""
         raise NotImplementedError
+
+    # ---- executed-step wrapper (pure; see queue_step / ensemble_step) ----------------------
+
+    def exec_init(self, obs: Mapping[str, jax.Array]):
+        """Wrapper state for an episode starting with single-step ``obs`` ``{key: (B, ...)}``."""
+        return queue_init(self, obs)
+
+    def exec_step(self, model, state, obs: Mapping[str, jax.Array], key: jax.Array):
+        """``(state, action (B, d_action))`` for one executed step (normalized units)."""
+        return queue_step(self, model, state, obs, key)
 
 
 # --------------------------------------------------------------------------------------------

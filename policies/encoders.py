@@ -184,7 +184,7 @@ def max_pool_3x3_s2(x):
     """PyTorch MaxPool2d(3, stride=2, padding=1) on NHWC (padding with -inf)."""
     return jax.lax.reduce_window(
         x,
-        jnp.array(-jnp.inf, x.dtype),
+        -jnp.inf,
         jax.lax.max,
         (1, 3, 3, 1),
         (1, 2, 2, 1),
@@ -195,24 +195,28 @@ def max_pool_3x3_s2(x):
 class ResNet18(nnx.Module):
     """ResNet-18 trunk (no avgpool / fc) with ``in_channels`` inputs.
 
-    ``__call__(x (B, H, W, in_channels), train=False) -> (B, ceil(H/32), ceil(W/32), 512)``.
-    Parameter count without ``fc``: 11,176,512 for 3 input channels (conv + norm affines).
+    ``__call__(x (B, H, W, in_channels), train=False) -> (B, ceil(H/32), ceil(W/32), 8 * width)``.
+    Parameter count without ``fc``: 11,176,512 for 3 input channels and ``width=64`` (conv + norm
+    affines). ``width`` (stem channels, torchvision: 64) scales every stage (w, 2w, 4w, 8w); small
+    widths are for tests and CPU presets.
     """
 
-    out_channels = 512
     stride = 32
 
-    def __init__(self, in_channels=3, norm="frozen_bn", *, rngs: nnx.Rngs, dtype=jnp.float32):
+    def __init__(
+        self, in_channels=3, norm="frozen_bn", *, rngs: nnx.Rngs, dtype=jnp.float32, width=64
+    ):
         if norm not in NORMS:
             raise unknown("norm", norm, NORMS)
         if in_channels < 1:
             raise ValueError(f"in_channels must be >= 1, got {in_channels}")
         self.in_channels = in_channels
         self.norm = norm
-        self.stem = ConvNorm(in_channels, 64, 7, 2, 3, norm, rngs=rngs, dtype=dtype)
+        self.out_channels = 8 * width
+        self.stem = ConvNorm(in_channels, width, 7, 2, 3, norm, rngs=rngs, dtype=dtype)
         blocks = []
-        c_in = 64
-        for i, c in enumerate((64, 128, 256, 512)):
+        c_in = width
+        for i, c in enumerate((width, 2 * width, 4 * width, 8 * width)):
             stride = 1 if i == 0 else 2
             blocks.append(BasicBlock(c_in, c, stride, norm, rngs=rngs, dtype=dtype))
             blocks.append(BasicBlock(c, c, 1, norm, rngs=rngs, dtype=dtype))
