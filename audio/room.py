@@ -200,6 +200,14 @@ def _check_positions(room: ShoeBox, source_pos, mic_pos):
                 f"{name} {bad.tolist()} is outside the room; positions must lie strictly inside "
                 f"(0, {size.tolist()}) m"
             )
+    src, mic = _concrete(source_pos), _concrete(mic_pos)
+    if source_pos is not None and src is not None and mic is not None:
+        d = np.linalg.norm(mic.astype(np.float64) - src.astype(np.float64), axis=-1)
+        if np.any(d == 0):
+            raise ValueError(
+                f"source_pos {src.tolist()} coincides with microphone {int(np.argmin(d))}; the "
+                "image-source gain 1/distance is infinite there"
+            )
 
 
 def _checkify_positions(room: ShoeBox, source_pos, mic_pos):

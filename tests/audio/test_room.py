@@ -232,6 +232,8 @@ def test_bad_positions_and_signals():
         R.simulate(room, np.array([5.0, np.nan, 1.0]), mics, np.zeros(10))
     with pytest.raises(ValueError, match=r"signal.*rank 2"):
         R.simulate(room, np.array([5.0, 5.0, 1.0]), mics, np.zeros((2, 10)))
+    with pytest.raises(ValueError, match="coincides with microphone 1"):
+        R.rir(room, mics[1], mics)
     with pytest.raises(ValueError, match=r"shape \(3,\)"):
         R.rir(room, np.array([5.0, 5.0]), mics)
     state = R.init_stream(room, mics)
