@@ -1,0 +1,168 @@
+"""Front-end tests: localization and identification on pyroomacoustics-rendered scenes, bad input.
+
+All windows (the >= 50 localization positions, the identification set, a silent window and one with
+a dead microphone) go through ONE jitted batched update, so the suite compiles the front-end once.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from audio import arrays, frontend
+
+FS = 16000
+N_POS = 56  # >= 50 localization positions; alternately sound A and sound B
+
+
+def chirp_call(rng, n):
+    """Sound A stand-in: repeated 2 -> 4.5 kHz sweeps with raised-sine envelopes (a bird call)."""
+    t = np.arange(n) / FS
+    y = np.zeros(n)
+    for k in range(int(n / FS / 0.25) + 1):
+        t0 = k * 0.25 + rng.uniform(0, 0.03)
+        m = (t >= t0) & (t < t0 + 0.12)
+        tt = t[m] - t0
+        f0, f1 = 2000 + rng.uniform(-200, 200), 4500 + rng.uniform(-300, 300)
+        y[m] += np.sin(2 * np.pi * (f0 * tt + (f1 - f0) * tt**2 / 0.24)) * np.sin(np.pi * tt / 0.12)
+    return y
+
+
+def buzz(rng, n):
+    """Sound B stand-in: a gated 220 Hz tone rich in harmonics (a buzzer)."""
+    t = np.arange(n) / FS
+    f0 = 220 + rng.uniform(-5, 5)
+    y = sum(np.sin(2 * np.pi * f0 * k * t + rng.uniform(0, 6.3)) / k for k in range(1, 35))
+    return y * (np.mod(t + rng.uniform(0, 0.2), 0.2) < 0.12)
+
+
+def render(geom, positions, signals, order=3, absorption=0.3):
+    import pyroomacoustics as pra
+
+    pra.constants.set("rir_hpf_enable", False)
+    room = pra.ShoeBox(
+        [10.0, 10.0, 3.0], fs=FS, materials=pra.Material(absorption), max_order=order
+    )
+    for p, s in zip(positions, signals, strict=True):
+        room.add_source(list(p), signal=s)
+    room.add_microphone_array(geom.mic_pos.T)
+    room.simulate()
+    return room.mic_array.signals[:, 4000 : 4000 + FS].astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Rendered windows, true positions, labels, and the features of one batched update."""
+    geom = arrays.sim_layout()
+    cfg = frontend.AudioConfig.preset("sim")
+    rng = np.random.default_rng(1234)
+    wins, pos, labels = [], [], []
+    for i in range(N_POS):
+        r = 0.22 * np.sqrt(rng.uniform())
+        a = rng.uniform(0, 2 * np.pi)
+        p = np.array([5.0 + r * np.cos(a), 5.0 + r * np.sin(a), 0.75])
+        label = i % 2
+        sig = (chirp_call if label == 0 else buzz)(rng, FS + 6000)
+        wins.append(render(geom, [p], [sig]))
+        pos.append(p[:2])
+        labels.append(label)
+    silent = np.zeros_like(wins[0])
+    dead = wins[0].copy()
+    dead[3] = 0.0
+    batch = np.stack([*wins, silent, dead])
+    fe = frontend.FrontEnd(cfg, geom)
+    update = jax.jit(fe.update)
+    state0 = fe.init(batch.shape[0])
+    state1, f1 = update(state0, jnp.asarray(batch))
+    state2, f2 = update(state1, jnp.asarray(batch))
+    return {
+        "geom": geom,
+        "cfg": cfg,
+        "fe": fe,
+        "pos": np.array(pos),
+        "labels": np.array(labels),
+        "f1": jax.tree.map(np.asarray, f1),
+        "f2": jax.tree.map(np.asarray, f2),
+        "state1": state1,
+        "batch": batch,
+    }
+
+
+@pytest.mark.slow
+def test_localization_peak_xy(scene):
+    err = np.linalg.norm(scene["f1"]["peak_xy"][:N_POS] - scene["pos"], axis=-1)
+    assert np.median(err) <= 0.01, np.sort(err)
+    assert np.percentile(err, 95) <= 0.02, np.sort(err)
+    # The warm-started second update localizes as well.
+    err2 = np.linalg.norm(scene["f2"]["peak_xy"][:N_POS] - scene["pos"], axis=-1)
+    assert np.median(err2) <= 0.01
+
+
+@pytest.mark.slow
+def test_identification_nearest_centroid(scene):
+    spec = scene["f1"]["spectrogram"][:N_POS].reshape(N_POS, -1)
+    y = scene["labels"]
+    train = np.arange(N_POS) < 16  # centroids from 16 positions, tested on 40 held-out ones
+    cents = np.stack([spec[train & (y == k)].mean(0) for k in (0, 1)])
+    d = ((spec[~train, None, :] - cents[None]) ** 2).sum(-1)
+    acc = np.mean(np.argmin(d, axis=1) == y[~train])
+    assert acc >= 0.99, acc
+
+
+@pytest.mark.slow
+def test_output_shapes_ranges_and_warm_start(scene):
+    f1, f2, cfg, geom = scene["f1"], scene["f2"], scene["cfg"], scene["geom"]
+    b = scene["batch"].shape[0]
+    assert f1["spatial_map"].shape == (b, 224, 224, geom.n_arrays)
+    assert f1["spectrogram"].shape == (b, 224, 224)
+    assert f1["peak_xy"].shape == (b, 2)
+    assert f1["doa"].shape == (b, geom.n_arrays, cfg.n_azimuths)
+    spec = f1["spectrogram"][:N_POS]
+    assert spec.min() >= 0 and spec.max() <= 1
+    np.testing.assert_allclose(f1["doa"][:N_POS].sum(-1), 1.0, rtol=1e-4)  # sum-normalized
+    # First update: 40 iterations at most; warm-started update: 15 at most (tol may stop early).
+    assert f1["nmf_iter"].max() <= cfg.nmf_iter_initial and f1["nmf_iter"].max() > 15
+    assert f2["nmf_iter"][:N_POS].max() <= cfg.nmf_iter_warm
+    # The silent window's factors collapse to zero, so its next update starts afresh.
+    assert f2["nmf_iter"][N_POS] > cfg.nmf_iter_warm
+    assert bool(np.all(np.asarray(scene["state1"]["started"])))
+
+
+@pytest.mark.slow
+def test_silent_and_dead_microphone_windows_are_finite(scene):
+    for f in (scene["f1"], scene["f2"]):
+        for k, v in f.items():
+            assert np.all(np.isfinite(v[N_POS:])), k
+    # The window with a dead microphone still localizes its source.
+    err = np.linalg.norm(scene["f1"]["peak_xy"][N_POS + 1] - scene["pos"][0])
+    assert err < 0.03, err
+
+
+def test_bad_window_shapes_raise():
+    geom = arrays.sim_layout()
+    cfg = frontend.AudioConfig.preset("sim")
+    fe = frontend.FrontEnd(cfg, geom)
+    with pytest.raises(ValueError, match=r"\(31, 16000\).*32, 16000"):
+        frontend.process(np.zeros((31, 16000), np.float32), geom, cfg)
+    with pytest.raises(ValueError, match="15999"):
+        fe.update(fe.init(None), np.zeros((32, 15999), np.float32))
+    with pytest.raises(ValueError, match="leading shape"):
+        fe.update(fe.init(2), np.zeros((3, 32, 16000), np.float32))
+
+
+def test_config_presets_and_errors():
+    sim = frontend.AudioConfig.preset("sim")
+    real = frontend.AudioConfig.preset("real")
+    assert (sim.num_src, real.num_src) == (3, 1)
+    assert (sim.d_floor_m, sim.gamma, real.d_floor_m, real.gamma) == (10.0, 1.0, 0.0, 0.0)
+    assert (sim.peak_exponent, real.peak_exponent) == (1.0, 4.0)
+    assert (sim.spec_fmax_hz, real.spec_fmax_hz, real.map_size_m) == (8000.0, 4000.0, 1.4)
+    assert sim.n_frames == 63 and sim.spec_bins == 257 and real.spec_bins == 129
+    with pytest.raises(ValueError, match="did you mean 'sim'"):
+        frontend.AudioConfig.preset("simm")
+    with pytest.raises(ValueError, match="map_variant"):
+        dataclasses.replace(sim, map_variant="F")
+    with pytest.raises(ValueError, match="music_freq_hz"):
+        dataclasses.replace(sim, music_freq_hz=(5000.0, 100.0))
