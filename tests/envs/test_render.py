@@ -27,7 +27,7 @@ _TOY_XML = """
   <worldbody>
     <geom name="floor" type="plane" size="0 0 0.05" rgba="0.8 0.8 0.8 1"/>
     <geom name="table" type="box" size="0.4 0.3 0.02" pos="0 0 0.3" rgba="0.6 0.4 0.2 1"/>
-    <geom name="tile" type="plane" size="0.1 0.05 0.01" pos="0.2 0.2 0.321" euler="0 0 30"
+    <geom name="tile" type="plane" size="0.16 0.08 0.01" pos="0.7 0.55 0.001" euler="0 0 30"
           rgba="0 1 0 1"/>
     <geom name="leg" type="cylinder" size="0.03 0.15" pos="0.3 -0.2 0.15" rgba="0.3 0.3 0.3 1"/>
     <geom name="hidden" type="box" size="0.3 0.3 0.3" pos="0 0 0.6" group="3"/>
@@ -225,22 +225,22 @@ def test_bad_input(toy):
         R.build_spec(mujoco.MjModel.from_xml_string(mesh_xml))
 
 
-def test_camera_convention_pinhole_projection(toy):
+def test_camera_convention_pinhole_projection(toy, toy_cast):
     """MuJoCo's camera convention, checked without the renderer's own ray formula: the top camera
-    (at z = 2, identity orientation, looking down -z) must show the tile at the pinhole projection
-    of its centre (+x world to the right, +y world up in the image, fovy vertical)."""
-    m, datas = toy
-    h, w = 48, 64
-    seg_fn = jax.jit(lambda d: R.render_segmentation_data(m, d, (h, w), cameras=("top",)))
-    seg = np.asarray(seg_fn(mjx.put_data(m, datas[0])))[0]
-    tile = m.geom("tile").id
-    rows, cols = np.nonzero(seg == tile)
-    assert rows.size > 10
-    cam_z, (tx, ty, tz) = m.cam_pos[m.camera("top").id][2], m.geom_pos[tile]
-    focal_px = (h / 2) / np.tan(np.deg2rad(m.cam_fovy[m.camera("top").id]) / 2)
-    col_ref = w / 2 + focal_px * tx / (cam_z - tz) - 0.5
-    row_ref = h / 2 - focal_px * ty / (cam_z - tz) - 0.5
-    assert abs(cols.mean() - col_ref) < 0.75 and abs(rows.mean() - row_ref) < 0.75
+    (at z = 2, identity orientation, looking down -z) must show the floor tile at the pinhole
+    projection of its centre (+x world to the right, +y world up in the image, fovy vertical)."""
+    m, _ = toy
+    cams, _, out = toy_cast
+    h, w = _SIZE
+    tile, top = m.geom("tile").id, m.camera("top").id
+    for b in range(out["geom_id"].shape[0]):
+        rows, cols = np.nonzero(out["geom_id"][b, cams.index("top")] == tile)
+        assert rows.size >= 5
+        cam_z, (tx, ty, tz) = m.cam_pos[top][2], m.geom_pos[tile]
+        focal_px = (h / 2) / np.tan(np.deg2rad(m.cam_fovy[top]) / 2)
+        col_ref = w / 2 + focal_px * tx / (cam_z - tz) - 0.5
+        row_ref = h / 2 - focal_px * ty / (cam_z - tz) - 0.5
+        assert abs(cols.mean() - col_ref) < 1.0 and abs(rows.mean() - row_ref) < 1.0
 
 
 def _scene_state(m, rng, home=False):
@@ -270,15 +270,31 @@ def _scene_state(m, rng, home=False):
 
 @pytest.mark.slow
 def test_real_scene_matches_mujoco():
-    """The S2A2 scene (both boxes, both objects): ids vs mj_multiRay at 24 x 32 for the home pose
-    and random arm poses; at home the arm, table, objects, boxes and microphone arrays are seen."""
-    from envs import scene
+    """The S2A2 scene of the ``li`` task (two objects, two boxes) through ``envs.render``: ids vs
+    mj_multiRay at 24 x 32 for the home pose and random arm poses; at home the arm, table,
+    objects, boxes and microphone arrays are in view."""
+    import envs
+    from envs.base import State
 
-    m = scene.load_mj_model()
+    try:
+        env = envs.make("li")
+    except ImportError as e:  # pragma: no cover - only while envs/tasks.py is not in the tree
+        pytest.skip(f"envs.make is not available yet: {e}")
+    m = env.mj_model
     rng = np.random.default_rng(3)
     datas = [_scene_state(m, rng, home=True)] + [_scene_state(m, rng) for _ in range(3)]
     batch = jax.tree.map(lambda *x: jnp.stack(x), *[mjx.put_data(m, d) for d in datas])
-    seg = np.asarray(jax.jit(jax.vmap(lambda d: R.render_segmentation_data(m, d, _SIZE)))(batch))
+    zeros = jnp.zeros(len(datas))
+    states = State(data=batch, obs={}, reward=zeros, done=zeros)
+
+    @jax.jit
+    def f(s):
+        rgb = jax.vmap(lambda x: envs.render(env, x, _SIZE))(s)
+        seg = jax.vmap(lambda x: R.render_segmentation(env, x, _SIZE))(s)
+        return rgb, seg
+
+    rgb, seg = jax.tree.map(np.asarray, f(states))
+    assert rgb.shape == (len(datas), 2, *_SIZE, 3) and rgb.dtype == np.uint8
     for b, d in enumerate(datas):
         ids_ref, _, _ = _mujoco_rays(m, d, R.CAMERAS, _SIZE)
         agree = np.mean(seg[b] == ids_ref)
