@@ -1,0 +1,519 @@
+"""Diffusion Policy (Chi et al. 2023) with S2A2's acoustic encoders.
+
+Architecture (paper Appendix "Diffusion Policy"; LeRobot's Diffusion where the paper is silent):
+
+* Each visual modality (RGB, shared by the cameras; spatial map; spectrogram) is resized to
+  ``resize_hw`` (84 x 84) and encoded by its own ResNet-18 (GroupNorm, from scratch) followed by
+  a spatial softmax with ``n_keypoints`` (32) keypoints, flattened to 64 values and passed
+  through Linear(64, 64) + ReLU. The features of all modalities and the state are concatenated per
+  observation step and flattened over the ``n_obs_steps`` (2) steps: the global conditioning.
+* Noise model: a FiLM-conditioned 1-D U-Net with ``down_dims`` (512, 1024, 2048), kernel 5,
+  8 groups, Mish, a 128-d sinusoidal step embedding; FiLM scale and bias from
+  [step embedding, global conditioning].
+* Training: DDPM with 100 steps, ``squaredcos_cap_v2`` betas, epsilon prediction, MSE loss
+  (optionally masked on padded steps; the paper and LeRobot do not mask).
+* Sampling: 100 DDPM steps (x0 clipped to [-1, 1], "fixed_small" variance) or DDIM
+  (``sampler="ddim"``, ``num_inference_steps``, eta = 0) as a faster option. Execution takes
+  ``n_action_steps`` (8) actions starting at index ``n_obs_steps - 1`` of the 16-step horizon.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from policies.base import OPTIMIZER_PRESETS, OptimizerPreset, PolicyConfig, unknown
+from policies.encoders import (
+    GroupNorm,
+    Linear,
+    ResNet18,
+    SpatialSoftmax,
+    as_images,
+    modality_channels,
+)
+
+BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
+SAMPLERS = ("ddpm", "ddim")
+
+# --------------------------------------------------------------------------------------------
+# Noise schedule and samplers (pure functions)
+# --------------------------------------------------------------------------------------------
+
+
+def make_betas(
+    num_steps: int, schedule: str = "squaredcos_cap_v2", beta_start=1e-4, beta_end=0.02
+) -> np.ndarray:
+    """DDPM betas (num_steps,) float64.
+
+    ``squaredcos_cap_v2`` (Nichol & Dhariwal 2021): ``beta_t = min(1 - abar((t+1)/T) / abar(t/T),
+    0.999)`` with ``abar(s) = cos((s + 0.008) / 1.008 * pi / 2) ** 2``.
+    """
+    if schedule == "squaredcos_cap_v2":
+        s = np.arange(num_steps + 1, dtype=np.float64) / num_steps
+        abar = np.cos((s + 0.008) / 1.008 * np.pi / 2) ** 2
+        return np.minimum(1.0 - abar[1:] / abar[:-1], 0.999)
+    if schedule == "linear":
+        return np.linspace(beta_start, beta_end, num_steps, dtype=np.float64)
+    raise unknown("beta schedule", schedule, BETA_SCHEDULES)
+
+
+def alphas_cumprod(betas: np.ndarray) -> np.ndarray:
+    """``abar_t = prod_{s <= t} (1 - beta_s)`` (float64)."""
+    return np.cumprod(1.0 - np.asarray(betas, np.float64))
+
+
+def ddpm_sample(
+    eps_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    key: jax.Array,
+    shape: tuple[int, ...],
+    betas: np.ndarray,
+    clip: float | None = 1.0,
+) -> jax.Array:
+    """Ancestral DDPM sampling (diffusers' DDPMScheduler, epsilon prediction, fixed_small).
+
+    Noise: ``keys = jax.random.split(key, T + 1)``; ``x_T = normal(keys[0], shape)``; the step at
+    t (T-1 down to 0) adds ``sigma_t * normal(keys[T - t], shape)`` when t > 0.
+
+    Args:
+        eps_fn: ``(x (shape), t (B,) int32) -> predicted noise (shape)``.
+        key: PRNG key.
+        shape: sample shape, leading axis B.
+        betas: (T,) beta schedule.
+        clip: clip the predicted x0 to [-clip, clip] (None: no clipping).
+
+    Returns:
+        x_0 of ``shape`` (float32).
+    """
+    t_count = len(betas)
+    abar = alphas_cumprod(betas)
+    abar_prev = np.concatenate([[1.0], abar[:-1]])
+    beta_t = 1.0 - abar / abar_prev
+    c_x0 = np.sqrt(abar_prev) * beta_t / (1.0 - abar)
+    c_xt = np.sqrt(1.0 - beta_t) * (1.0 - abar_prev) / (1.0 - abar)
+    sigma = np.sqrt(np.maximum((1.0 - abar_prev) / (1.0 - abar) * beta_t, 1e-20))
+    sigma[0] = 0.0
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    consts = (f32(np.sqrt(abar)), f32(np.sqrt(1.0 - abar)), f32(c_x0), f32(c_xt), f32(sigma))
+    keys = jax.random.split(key, t_count + 1)
+    x = jax.random.normal(keys[0], shape, jnp.float32)
+    ts = jnp.arange(t_count - 1, -1, -1, dtype=jnp.int32)
+
+    def step(x, inp):
+        t, k = inp
+        sa, s1a, cx0, cxt, sig = (c[t] for c in consts)
+        eps = eps_fn(x, jnp.full((shape[0],), t, jnp.int32)).astype(jnp.float32)
+        x0 = (x - s1a * eps) / sa
+        if clip is not None:
+            x0 = jnp.clip(x0, -clip, clip)
+        x = cx0 * x0 + cxt * x + sig * jax.random.normal(k, shape, jnp.float32)
+        return x, None
+
+    x, _ = jax.lax.scan(step, x, (ts, keys[1:]))
+    return x
+
+
+def ddim_timesteps(num_train: int, num_inference: int) -> np.ndarray:
+    """diffusers' "leading" DDIM timesteps, descending: ``arange(n) * (T // n)`` reversed."""
+    if not 1 <= num_inference <= num_train:
+        raise ValueError(f"num_inference_steps must be in [1, {num_train}], got {num_inference}")
+    return (np.arange(num_inference) * (num_train // num_inference))[::-1].astype(np.int64)
+
+
+def ddim_sample(
+    eps_fn, key, shape, betas: np.ndarray, num_inference: int, clip: float | None = 1.0
+) -> jax.Array:
+    """Deterministic DDIM sampling (eta = 0, ``set_alpha_to_one``): from ``x_T ~ normal(key)``,
+    ``x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps`` at each of the DDIM timesteps."""
+    t_count = len(betas)
+    abar = alphas_cumprod(betas)
+    ts = ddim_timesteps(t_count, num_inference)
+    prev = ts - t_count // num_inference
+    abar_prev = np.where(prev >= 0, abar[np.maximum(prev, 0)], 1.0)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    sa, s1a = f32(np.sqrt(abar[ts])), f32(np.sqrt(1 - abar[ts]))
+    sap, s1ap = f32(np.sqrt(abar_prev)), f32(np.sqrt(1 - abar_prev))
+    x = jax.random.normal(key, shape, jnp.float32)
+
+    def step(x, i):
+        t = jnp.asarray(ts, jnp.int32)[i]
+        eps = eps_fn(x, jnp.full((shape[0],), t, jnp.int32)).astype(jnp.float32)
+        x0 = (x - s1a[i] * eps) / sa[i]
+        if clip is not None:
+            x0 = jnp.clip(x0, -clip, clip)
+        return sap[i] * x0 + s1ap[i] * eps, None
+
+    x, _ = jax.lax.scan(step, x, jnp.arange(len(ts)))
+    return x
+
+
+# --------------------------------------------------------------------------------------------
+# 1-D U-Net
+# --------------------------------------------------------------------------------------------
+
+
+def mish(x):
+    return x * jnp.tanh(jax.nn.softplus(x))
+
+
+class Conv1d(nnx.Module):
+    """(B, T, C) 1-D convolution, 'same' padding for odd kernels, torch-style init."""
+
+    def __init__(self, c_in, c_out, k, stride=1, padding=None, *, rngs, dtype, transpose=False):
+        bound = 1.0 / math.sqrt(c_in * k)
+        self.kernel = nnx.Param(
+            jax.random.uniform(rngs.params(), (k, c_in, c_out), jnp.float32, -bound, bound)
+        )
+        self.bias = nnx.Param(
+            jax.random.uniform(rngs.params(), (c_out,), jnp.float32, -bound, bound)
+        )
+        self.stride = stride
+        self.padding = k // 2 if padding is None else padding
+        self.transpose = transpose
+        self.dtype = dtype
+
+    def __call__(self, x):
+        k = self.kernel.shape[0]
+        if self.transpose:  # torch ConvTranspose1d(stride, padding): lhs-dilated convolution
+            p = k - 1 - self.padding
+            y = jax.lax.conv_general_dilated(
+                x.astype(self.dtype),
+                self.kernel[...].astype(self.dtype),
+                window_strides=(1,),
+                padding=((p, p),),
+                lhs_dilation=(self.stride,),
+                dimension_numbers=("NWC", "WIO", "NWC"),
+            )
+        else:
+            p = self.padding
+            y = jax.lax.conv_general_dilated(
+                x.astype(self.dtype),
+                self.kernel[...].astype(self.dtype),
+                window_strides=(self.stride,),
+                padding=((p, p),),
+                dimension_numbers=("NWC", "WIO", "NWC"),
+            )
+        return y + self.bias[...].astype(self.dtype)
+
+
+class Conv1dBlock(nnx.Module):
+    """Conv1d -> GroupNorm -> Mish."""
+
+    def __init__(self, c_in, c_out, k, n_groups, *, rngs, dtype):
+        self.conv = Conv1d(c_in, c_out, k, rngs=rngs, dtype=dtype)
+        self.norm = GroupNorm(c_out, n_groups)
+
+    def __call__(self, x):
+        return mish(self.norm(self.conv(x)))
+
+
+class FiLMResBlock(nnx.Module):
+    """Two conv blocks with FiLM (scale, bias) from the conditioning after the first."""
+
+    def __init__(self, c_in, c_out, cond_dim, k, n_groups, use_scale, *, rngs, dtype):
+        self.b1 = Conv1dBlock(c_in, c_out, k, n_groups, rngs=rngs, dtype=dtype)
+        self.b2 = Conv1dBlock(c_out, c_out, k, n_groups, rngs=rngs, dtype=dtype)
+        self.cond = Linear(cond_dim, 2 * c_out if use_scale else c_out, rngs=rngs, dtype=dtype)
+        self.res = Conv1d(c_in, c_out, 1, rngs=rngs, dtype=dtype) if c_in != c_out else None
+        self.use_scale = use_scale
+        self.c_out = c_out
+
+    def __call__(self, x, cond):
+        out = self.b1(x)
+        film = self.cond(mish(cond))[:, None, :]
+        if self.use_scale:
+            out = film[..., : self.c_out] * out + film[..., self.c_out :]
+        else:
+            out = out + film
+        out = self.b2(out)
+        return out + (x if self.res is None else self.res(x))
+
+
+def timestep_embedding(t: jax.Array, dim: int) -> jax.Array:
+    """Sinusoidal step embedding (B,) -> (B, dim): [sin, cos] with log-spaced frequencies."""
+    half = dim // 2
+    freqs = jnp.exp(-math.log(10_000.0) / (half - 1) * jnp.arange(half))
+    a = t.astype(jnp.float32)[:, None] * freqs[None]
+    return jnp.concatenate([jnp.sin(a), jnp.cos(a)], axis=-1)
+
+
+class UNet1d(nnx.Module):
+    """FiLM-conditioned 1-D U-Net: ``(x (B, T, d_action), t (B,), cond (B, C)) -> (B, T, d)``."""
+
+    def __init__(
+        self, d_action, cond_dim, down_dims, k, n_groups, step_dim, use_scale, *, rngs, dtype
+    ):
+        self.step_dim = step_dim
+        self.step_l1 = Linear(step_dim, 4 * step_dim, rngs=rngs, dtype=dtype)
+        self.step_l2 = Linear(4 * step_dim, step_dim, rngs=rngs, dtype=dtype)
+        cd = step_dim + cond_dim
+        rb = lambda a, b: FiLMResBlock(a, b, cd, k, n_groups, use_scale, rngs=rngs, dtype=dtype)
+        dims = (d_action, *down_dims)
+        in_out = list(zip(dims[:-1], dims[1:], strict=True))
+        downs = []
+        for i, (a, b) in enumerate(in_out):
+            last = i == len(in_out) - 1
+            down = None if last else Conv1d(b, b, 3, 2, 1, rngs=rngs, dtype=dtype)
+            downs.append(nnx.List([rb(a, b), rb(b, b)] + ([down] if down else [])))
+        self.downs = nnx.List(downs)
+        self.mids = nnx.List([rb(down_dims[-1], down_dims[-1]), rb(down_dims[-1], down_dims[-1])])
+        ups = []
+        for a, b in reversed(in_out[1:]):
+            up = Conv1d(a, a, 4, 2, 1, rngs=rngs, dtype=dtype, transpose=True)
+            ups.append(nnx.List([rb(2 * b, a), rb(a, a), up]))
+        self.ups = nnx.List(ups)
+        self.final_block = Conv1dBlock(
+            down_dims[0], down_dims[0], k, n_groups, rngs=rngs, dtype=dtype
+        )
+        self.final = Conv1d(down_dims[0], d_action, 1, rngs=rngs, dtype=dtype)
+
+    def __call__(self, x, t, cond):
+        emb = self.step_l2(mish(self.step_l1(timestep_embedding(t, self.step_dim))))
+        cond = jnp.concatenate([emb.astype(cond.dtype), cond], axis=-1)
+        skips = []
+        for mods in self.downs:
+            x = mods[1](mods[0](x, cond), cond)
+            skips.append(x)
+            if len(mods) > 2:
+                x = mods[2](x)
+        for m in self.mids:
+            x = m(x, cond)
+        for mods in self.ups:
+            x = jnp.concatenate([x, skips.pop()], axis=-1)
+            x = mods[2](mods[1](mods[0](x, cond), cond))
+        return self.final(self.final_block(x)).astype(jnp.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class DiffusionConfig(PolicyConfig):
+    """Diffusion Policy hyperparameters (defaults: the paper's table and LeRobot)."""
+
+    name: ClassVar[str] = "diffusion"
+
+    optimizer: OptimizerPreset = OPTIMIZER_PRESETS["diffusion"]
+    """Adam, lr 1e-4, weight decay 1e-6, cosine with 500 warm-up steps, batch 32."""
+    n_obs_steps: int = 2
+    """Observation history."""
+    horizon: int = 16
+    """Predicted action sequence H_d (starting at the first observation step)."""
+    n_action_steps: int = 8
+    """Executed actions per inference."""
+    exec_start: int = 1
+    """Set to n_obs_steps - 1 (first executed action = the current step)."""
+    state_norm: str = "min_max"
+    """State normalization (min/max -> [-1, 1])."""
+    action_norm: str = "min_max"
+    """Action normalization (min/max -> [-1, 1], matching the [-1, 1] sample clip)."""
+    resize_hw: tuple[int, int] | None = (84, 84)
+    """Resize every visual input to this (H, W) before its encoder (None: no resize)."""
+    backbone_width: int = 64
+    """ResNet-18 stem width (64 = torchvision)."""
+    backbone_norm: str = "group"
+    """ResNet-18 norm: group (LeRobot, from scratch), bn (trainable) or frozen_bn."""
+    n_keypoints: int = 32
+    """Spatial-softmax keypoints per modality."""
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    """U-Net channels per level."""
+    kernel_size: int = 5
+    """U-Net convolution kernel."""
+    n_groups: int = 8
+    """U-Net GroupNorm groups."""
+    step_embed_dim: int = 128
+    """Diffusion step embedding size."""
+    use_film_scale: bool = True
+    """FiLM with scale and bias (else bias only)."""
+    num_train_timesteps: int = 100
+    """DDPM steps."""
+    beta_schedule: str = "squaredcos_cap_v2"
+    """Noise schedule."""
+    clip_sample: float | None = 1.0
+    """Clip predicted x0 (and thus samples) to [-clip, clip]."""
+    sampler: str = "ddpm"
+    """ddpm (100 steps, the paper) or ddim."""
+    num_inference_steps: int | None = None
+    """Sampling steps (None: num_train_timesteps; DDIM only may use fewer)."""
+    mask_loss: bool = False
+    """Exclude padded action steps from the loss (paper/LeRobot: no)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "exec_start", self.n_obs_steps - 1)
+        super().__post_init__()
+        if self.beta_schedule not in BETA_SCHEDULES:
+            raise unknown("beta schedule", self.beta_schedule, BETA_SCHEDULES)
+        if self.sampler not in SAMPLERS:
+            raise unknown("sampler", self.sampler, SAMPLERS)
+        n_inf = self.num_inference_steps
+        if n_inf is not None and self.sampler == "ddpm" and n_inf != self.num_train_timesteps:
+            raise ValueError(
+                f"DDPM samples with all {self.num_train_timesteps} steps; got "
+                f"num_inference_steps={n_inf} (use sampler='ddim' for fewer)"
+            )
+        factor = 2 ** (len(self.down_dims) - 1)
+        if self.horizon % factor:
+            raise ValueError(f"horizon {self.horizon} must be divisible by {factor} (U-Net levels)")
+
+    @classmethod
+    def presets(cls) -> dict[str, dict[str, Any]]:
+        opt = OPTIMIZER_PRESETS["diffusion"]
+        return {
+            "paper": {},
+            "tiny": dict(
+                image_hw=(32, 32),
+                map_hw=(32, 32),
+                spec_hw=(32, 32),
+                resize_hw=None,
+                backbone_width=8,
+                n_keypoints=8,
+                down_dims=(32, 64),
+                step_embed_dim=16,
+                n_groups=4,
+                horizon=8,
+                n_action_steps=4,
+                num_train_timesteps=20,
+                optimizer=dataclasses.replace(opt, lr=1e-3, warmup_steps=20, batch_size=16),
+            ),
+            "quick": dict(
+                image_hw=(96, 96),
+                map_hw=(96, 96),
+                spec_hw=(96, 96),
+                resize_hw=(84, 84),
+                backbone_width=16,
+                n_keypoints=16,
+                down_dims=(64, 128, 256),
+                step_embed_dim=64,
+                optimizer=dataclasses.replace(opt, lr=3e-4, warmup_steps=100, batch_size=16),
+            ),
+            "ci": dict(
+                image_hw=(16, 16),
+                map_hw=(16, 16),
+                spec_hw=(16, 16),
+                resize_hw=None,
+                backbone_width=4,
+                n_keypoints=4,
+                down_dims=(16, 32),
+                step_embed_dim=8,
+                n_groups=2,
+                horizon=4,
+                n_action_steps=2,
+                num_train_timesteps=10,
+                optimizer=dataclasses.replace(
+                    opt, lr=1e-3, warmup_steps=2, batch_size=4, train_steps=20
+                ),
+            ),
+        }
+
+    @property
+    def betas(self) -> np.ndarray:
+        return make_betas(self.num_train_timesteps, self.beta_schedule)
+
+    def create(self, key: jax.Array) -> DiffusionPolicy:
+        return DiffusionPolicy(self, rngs=nnx.Rngs(key))
+
+
+# --------------------------------------------------------------------------------------------
+# Model
+# --------------------------------------------------------------------------------------------
+
+
+class KeypointEncoder(nnx.Module):
+    """ResNet-18 -> spatial softmax -> Linear(2K, 2K) -> ReLU: (N, H, W, C) -> (N, 2K)."""
+
+    def __init__(self, c_in, cfg: DiffusionConfig, *, rngs):
+        dt = cfg.compute_dtype
+        self.backbone = ResNet18(
+            c_in, cfg.backbone_norm, rngs=rngs, dtype=dt, width=cfg.backbone_width
+        )
+        self.kp = SpatialSoftmax(self.backbone.out_channels, cfg.n_keypoints, rngs=rngs, dtype=dt)
+        self.out = Linear(2 * cfg.n_keypoints, 2 * cfg.n_keypoints, rngs=rngs, dtype=dt)
+        self.resize_hw = cfg.resize_hw
+
+    def __call__(self, x, train=False):
+        if self.resize_hw is not None and tuple(x.shape[1:3]) != tuple(self.resize_hw):
+            x = jax.image.resize(x, (x.shape[0], *self.resize_hw, x.shape[3]), "bilinear")
+        kp = self.kp(self.backbone(x, train))
+        return jax.nn.relu(self.out(kp.reshape(kp.shape[0], -1)))
+
+
+class DiffusionPolicy(nnx.Module):
+    """Diffusion Policy model; inputs are normalized (policies.base)."""
+
+    def __init__(self, cfg: DiffusionConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        enc = {}
+        feat = cfg.d_state
+        for k in cfg.obs_keys:
+            if k == "state":
+                continue
+            enc[k] = KeypointEncoder(modality_channels(k, cfg.n_map_channels), cfg, rngs=rngs)
+            feat += 2 * cfg.n_keypoints * (cfg.n_cams if k == "rgb" else 1)
+        self.encoders = nnx.Dict(enc)
+        self.global_cond_dim = feat * cfg.n_obs_steps
+        self.unet = UNet1d(
+            cfg.d_action,
+            self.global_cond_dim,
+            cfg.down_dims,
+            cfg.kernel_size,
+            cfg.n_groups,
+            cfg.step_embed_dim,
+            cfg.use_film_scale,
+            rngs=rngs,
+            dtype=cfg.compute_dtype,
+        )
+
+    def global_cond(self, obs, train=False):
+        """(B, n_obs_steps * (d_state + features)) conditioning vector."""
+        cfg = self.cfg
+        state = obs["state"].astype(jnp.float32)
+        b, t = state.shape[:2]
+        feats = [state]
+        for k in cfg.obs_keys:
+            if k == "state":
+                continue
+            x = as_images(k, obs[k])  # (B, T, V, H, W, C)
+            v = x.shape[2]
+            f = self.encoders[k](x.reshape(b * t * v, *x.shape[3:]), train)
+            feats.append(f.astype(jnp.float32).reshape(b, t, v * f.shape[-1]))
+        return jnp.concatenate(feats, axis=-1).reshape(b, -1)
+
+    def loss(self, batch, key):
+        """Epsilon-prediction MSE; ``(loss, {"mse"})``."""
+        cfg = self.cfg
+        cfg.validate_batch(batch)
+        x0 = batch["actions"].astype(jnp.float32)
+        b = x0.shape[0]
+        cond = self.global_cond(batch["obs"], train=True).astype(cfg.compute_dtype)
+        k_eps, k_t = jax.random.split(key)
+        eps = jax.random.normal(k_eps, x0.shape, jnp.float32)
+        t = jax.random.randint(k_t, (b,), 0, cfg.num_train_timesteps)
+        abar = jnp.asarray(alphas_cumprod(cfg.betas), jnp.float32)[t][:, None, None]
+        xt = jnp.sqrt(abar) * x0 + jnp.sqrt(1.0 - abar) * eps
+        pred = self.unet(xt, t, cond)
+        err = jnp.square(pred - eps)
+        if cfg.mask_loss:
+            err = err * (~batch["action_is_pad"].astype(bool))[..., None]
+        loss = err.mean()
+        return loss, {"mse": loss}
+
+    def sample_actions(self, obs, key):
+        """Denoised action sequence (B, horizon, d_action) in [-clip, clip]."""
+        cfg = self.cfg
+        cfg.validate_obs(obs)
+        cond = self.global_cond(obs, train=False).astype(cfg.compute_dtype)
+        b = cond.shape[0]
+        eps_fn = lambda x, t: self.unet(x, t, cond)
+        shape = (b, cfg.horizon, cfg.d_action)
+        if cfg.sampler == "ddim":
+            n = cfg.num_inference_steps or cfg.num_train_timesteps
+            return ddim_sample(eps_fn, key, shape, cfg.betas, n, cfg.clip_sample)
+        return ddpm_sample(eps_fn, key, shape, cfg.betas, cfg.clip_sample)
