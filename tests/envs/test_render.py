@@ -6,6 +6,9 @@ must agree too.
 """
 
 import importlib
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -241,6 +244,53 @@ def test_camera_convention_pinhole_projection(toy, toy_cast):
         col_ref = w / 2 + focal_px * tx / (cam_z - tz) - 0.5
         row_ref = h / 2 - focal_px * ty / (cam_z - tz) - 0.5
         assert abs(cols.mean() - col_ref) < 1.0 and abs(rows.mean() - row_ref) < 1.0
+
+
+_GL_SCRIPT = """
+import sys, numpy as np, mujoco
+xml, qpos_path, out_path, h, w = sys.argv[1:6]
+m = mujoco.MjModel.from_xml_string(open(xml).read())
+r = mujoco.Renderer(m, int(h), int(w))
+r.enable_segmentation_rendering()
+out = []
+for q in np.load(qpos_path):
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    segs = []
+    for cam in sys.argv[6:]:
+        r.update_scene(d, cam)
+        s = r.render()
+        segs.append(np.where(s[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), s[..., 0], -1))
+    out.append(segs)
+r.close()
+np.save(out_path, np.asarray(out, np.int32))
+"""
+
+
+def test_matches_mujoco_opengl_segmentation(toy, toy_cast, tmp_path):
+    """A second oracle, independent of the renderer's ray formula: MuJoCo's own OpenGL
+    segmentation rendering (``mujoco.Renderer``, EGL), run in a subprocess so the GL backend can
+    be chosen. Skipped where no OpenGL context can be made."""
+    m, datas = toy
+    cams, _, out = toy_cast
+    xml, qpos, res = tmp_path / "toy.xml", tmp_path / "qpos.npy", tmp_path / "seg.npy"
+    xml.write_text(_TOY_XML)
+    np.save(qpos, np.stack([d.qpos for d in datas]))
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+    cmd = [sys.executable, "-c", _GL_SCRIPT, str(xml), str(qpos), str(res), *map(str, _SIZE)]
+    try:
+        proc = subprocess.run(
+            cmd + list(cams), env=env, capture_output=True, text=True, timeout=120
+        )
+    except subprocess.TimeoutExpired:
+        pytest.skip("MuJoCo OpenGL rendering timed out")
+    if proc.returncode != 0:
+        pytest.skip(f"no MuJoCo OpenGL rendering here: {proc.stderr.strip()[-200:]}")
+    gl = np.load(res)
+    assert gl.shape == out["geom_id"].shape
+    agree = np.mean(gl == out["geom_id"], axis=(1, 2, 3))
+    assert np.all(agree >= 0.98), f"agreement with MuJoCo's GL segmentation: {agree}"
 
 
 def _scene_state(m, rng, home=False):
