@@ -405,7 +405,7 @@ class StreamState:
     Size per environment (float32), with ``M`` microphones, ``N = room.n_taps`` and ``W`` the
     window length in samples: ``4 * (M * (N - 1) + M * W + 3 * M) + 24`` bytes. For the paper's
     setup (M = 32, 10 x 10 x 3 m room at order 3 so N = 2011, W = 16000) that is about
-    2.31 MB per environment (the 1.0 s window 2.05 MB, the tail 0.26 MB), 9.5 GB for 4096.
+    2.31 MB per environment (the 1.0 s window 2.05 MB, the tail 0.26 MB), 9.4 GB for 4096.
 
     Attributes:
         mic_pos: (M, 3) microphone positions in metres.

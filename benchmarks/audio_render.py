@@ -112,19 +112,30 @@ def main(argv=None):
 
     room = R.ShoeBox((10.0, 10.0, 3.0), absorption=0.3, max_order=3, fs=16000)
     mic_pos = sim_layout().mic_pos  # (32, 3)
-    pra_s = time_pra(mic_pos, args.pra_repeat)
-    pra_ups = 1.0 / pra_s
-    rows, results = [], []
+    rows, results, pra_times = [], [], []
     for b in batches:
+        # The reference is re-timed next to every batch, so a noisy shared machine affects both.
+        pra_s = time_pra(mic_pos, args.pra_repeat)
+        pra_times.append(pra_s)
         t, _ = time_jax(room, mic_pos, b, args.n_repeat)
-        ups = b / t["median_s"]
-        rows.append([b, t["median_s"] * 1e3, t["compile_s"], ups, ups / pra_ups])
-        results.append({"batch": b, **t, "env_updates_per_s": ups, "ratio_vs_pra": ups / pra_ups})
+        ups, pra_ups = b / t["median_s"], 1.0 / pra_s
+        rows.append([b, t["median_s"] * 1e3, t["compile_s"], ups, pra_s * 1e3, ups / pra_ups])
+        results.append(
+            {
+                "batch": b,
+                **t,
+                "env_updates_per_s": ups,
+                "pra_median_s_per_update": pra_s,
+                "ratio_vs_pra": ups / pra_ups,
+            }
+        )
         print(f"batch {b}: {ups:,.0f} env-updates/s ({ups / pra_ups:.2f}x pyroomacoustics)")
+    pra_s = float(np.median(pra_times))
+    pra_ups = 1.0 / pra_s
     print_table(
         "audio_render: one 0.1 s block, 32 mics, order 3 (pyroomacoustics "
-        f"{pra_ups:,.1f} updates/s on one core)",
-        ["batch", "median ms", "compile s", "env-updates/s", "x pyroomacoustics"],
+        f"median {pra_ups:,.1f} updates/s on one core)",
+        ["batch", "median ms", "compile s", "env-updates/s", "pra ms/update", "x pra"],
         rows,
     )
     write_json(
