@@ -40,6 +40,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 FORMAT = "s2a2-dataset"
@@ -544,3 +545,214 @@ class Sampler:
                 i += 1
         finally:
             stop_flag.set()
+
+
+# --------------------------------------------------------------------------------------------
+# Collection
+# --------------------------------------------------------------------------------------------
+
+
+def _open_or_create(root: Path, task: str, image_size: int, seed: int, audio_rate_hz: int) -> dict:
+    meta_path = root / "dataset.json"
+    if meta_path.is_file():
+        try:
+            meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(
+                f"{meta_path}: corrupted ({e}); delete the folder to start over"
+            ) from None
+        for k, want in (
+            ("task", task),
+            ("image_size", image_size),
+            ("seed", seed),
+            ("audio_rate_hz", audio_rate_hz),
+        ):
+            if meta.get(k) != want:
+                raise DatasetError(
+                    f"{meta_path}: existing dataset has {k}={meta.get(k)!r}, this collection asks "
+                    f"{want!r}; use another --data-dir or delete the folder"
+                )
+        return meta
+    root.mkdir(parents=True, exist_ok=True)
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "task": task,
+        "image_size": image_size,
+        "audio_rate_hz": audio_rate_hz,
+        "seed": seed,
+        "fields": {k: v[0] for k, v in STEP_FIELDS.items()},
+        "episodes": [],
+        "n_attempts": 0,
+        "n_failed": 0,
+        "complete": False,
+    }
+
+
+def collect(
+    task: str,
+    n_episodes: int,
+    key: jax.Array | int,
+    out_dir: str | os.PathLike,
+    *,
+    image_size: int = 224,
+    episode_steps: int = 700,
+    batch: int = 64,
+    audio_rate_hz: int = 10,
+    seed: int | None = None,
+    env_overrides: dict | None = None,
+    progress: bool = True,
+    max_attempts: int | None = None,
+) -> Path:
+    """Collects ``n_episodes`` successful expert demonstrations of ``task`` into ``out_dir``.
+
+    The expert (``envs.expert.rollout``) plans with privileged truth; its actions are then replayed
+    through the full :class:`~s2a2_jax.pipeline.Pipeline` (physics, both cameras, room acoustics,
+    front-end), ``batch`` episodes at a time in one jitted, vmapped program. Only successful
+    episodes are stored (``n_failed`` counts the others); an episode is stored up to the step at
+    which it ended. Resumable: a killed run continues from the attempts recorded in
+    ``dataset.json`` (re-running an interrupted batch rewrites the same episode folders, so
+    nothing is duplicated).
+
+    Args:
+        task: ``envs.names()``.
+        n_episodes: successful episodes wanted in total.
+        key: a ``jax.random`` key or an int seed; attempt ``i`` uses ``fold_in(key, i)``.
+        out_dir: the dataset folder.
+        image_size: stored resolution of cameras, map and spectrogram (px).
+        episode_steps: control steps per attempt (700 in the paper).
+        batch: episodes simulated in parallel.
+        audio_rate_hz: acoustic update rate.
+        seed: recorded seed (default: the int ``key``, else 0).
+        env_overrides: passed to ``envs.make``.
+        progress: show a progress bar.
+        max_attempts: give up (DatasetError) after this many attempts (default 4 x n_episodes + 2
+            batches).
+
+    Returns:
+        The dataset folder.
+    """
+    import jax.numpy as jnp
+
+    import envs
+    from envs import expert
+    from s2a2_jax.pipeline import ObsConfig, Pipeline
+
+    if n_episodes < 1 or batch < 1 or episode_steps < 1:
+        raise ValueError(
+            f"n_episodes, batch and episode_steps must be >= 1, got {n_episodes}, {batch}, "
+            f"{episode_steps}"
+        )
+    if isinstance(key, int):
+        seed = key if seed is None else seed
+        key = jax.random.key(key)
+    seed = 0 if seed is None else int(seed)
+    root = Path(out_dir)
+    meta = _open_or_create(root, task, image_size, seed, audio_rate_hz)
+    max_attempts = max_attempts or 4 * n_episodes + 2 * batch
+    env = envs.make(task, **(env_overrides or {}))
+    pipe = Pipeline(env, obs_config=ObsConfig(image_size=image_size, audio_rate_hz=audio_rate_hz))
+
+    def one(k):
+        k_env = pipe.env_key(k)
+        traj = expert.rollout(env, k_env, n_steps=episode_steps)
+        _, rec = pipe.rollout_actions(k, traj["actions"])
+        return traj["actions"], rec
+
+    run_batch = jax.jit(jax.vmap(one))
+    bar = _progress(progress, f"collect {task}", n_episodes, len(meta["episodes"]))
+    try:
+        while len(meta["episodes"]) < n_episodes:
+            if meta["n_attempts"] >= max_attempts:
+                raise DatasetError(
+                    f"{root}: only {len(meta['episodes'])} of {n_episodes} successful episodes "
+                    f"after {meta['n_attempts']} attempts; the expert fails too often"
+                )
+            first = meta["n_attempts"]
+            idx = jnp.arange(first, first + batch)
+            keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(idx)
+            actions, rec = jax.device_get(run_batch(keys))
+            for j in range(batch):
+                if len(meta["episodes"]) >= n_episodes:
+                    break
+                done = np.asarray(rec["done"][j]) > 0
+                success = np.asarray(rec["success"][j]) > 0
+                # rec[t] is the state before action t; the episode ended after action t_end - 1.
+                ended = np.where(done)[0]
+                t_end = int(ended[0]) if len(ended) else episode_steps
+                ok = bool(len(ended) and success[t_end])
+                if not ok:
+                    meta["n_failed"] += 1
+                    continue
+                o = rec["obs"]
+                steps = {
+                    "state": o["state"][j, :t_end],
+                    "action": actions[j, :t_end],
+                    "source_pos": rec["source_pos"][j, :t_end],
+                    "source_active": rec["source_active"][j, :t_end],
+                    "rgb": o["rgb"][j, :t_end],
+                    "spatial_map": quantize01(o["spatial_map"][j, :t_end]),
+                    "spectrogram": quantize01(o["spectrogram"][j, :t_end]),
+                }
+                index = first + j
+                write_episode(root, index, steps)
+                meta["episodes"].append(
+                    {
+                        "index": index,
+                        "length": t_end,
+                        "seed": seed,
+                        "attempt": index,
+                        "success": True,
+                        "sound_id": int(np.asarray(rec["sound_id"][j, 0])),
+                        "source_pos_start": np.asarray(rec["source_pos"][j, 0]).tolist(),
+                        "bytes": _folder_bytes(root / "episodes" / f"{index:06d}"),
+                    }
+                )
+                bar.advance()
+            meta["n_attempts"] = first + batch
+            _atomic_json(root / "dataset.json", meta)
+    finally:
+        bar.close()
+    save_stats(root, compute_stats(root, meta["episodes"]))
+    meta["complete"] = True
+    _atomic_json(root / "dataset.json", meta)
+    return root
+
+
+def _folder_bytes(d: Path) -> int:
+    return int(sum(f.stat().st_size for f in d.iterdir()))
+
+
+class _Bar:
+    def __init__(self, enabled: bool, title: str, total: int, done: int):
+        self._p = None
+        if enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self._p = Progress(
+                "[progress.description]{task.description}",
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+            )
+            self._p.start()
+            self._t = self._p.add_task(title, total=total, completed=done)
+
+    def advance(self, n: int = 1):
+        if self._p is not None:
+            self._p.advance(self._t, n)
+
+    def close(self):
+        if self._p is not None:
+            self._p.stop()
+
+
+def _progress(enabled: bool, title: str, total: int, done: int) -> _Bar:
+    return _Bar(enabled, title, total, done)

@@ -1,0 +1,216 @@
+"""Closed-loop evaluation of a policy on many environments at once.
+
+One jitted program: ``vmap`` over episodes of the pipeline (physics, cameras, audio, front-end)
+and the policy with its execution rule (ACT: temporal ensembling with k = 0.01, re-planning every
+step; the others: an action queue of ``n_action_steps``), ``lax.scan`` over up to 700 control
+steps. An episode counts as a success if the environment reports success at the step it ends
+(placing the wrong object ends it as a failure), as the paper counts the fraction of 100 trials
+in which the correct object lands in the correct box within 700 steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from policies import base as pbase
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalResult:
+    """Outcome of one evaluation.
+
+    Attributes:
+        success: (N,) bool per episode.
+        steps_to_done: (N,) int, control steps until the episode ended (n_steps if it never did).
+        success_rate: fraction of successful episodes.
+        ci95: (low, high) Wilson 95% interval of the success rate.
+        records: per-episode dicts (index, success, steps, sound id, source position).
+        frames: optional (n_video, T, ...) arrays for a video (rgb, spatial_map), else None.
+    """
+
+    success: np.ndarray
+    steps_to_done: np.ndarray
+    success_rate: float
+    ci95: tuple[float, float]
+    records: list[dict[str, Any]]
+    frames: dict[str, np.ndarray] | None = None
+    latents: dict[str, np.ndarray] | None = None
+
+    def summary(self) -> str:
+        lo, hi = self.ci95
+        n = len(self.success)
+        return (
+            f"success {self.success_rate * 100:.1f}% ({int(self.success.sum())}/{n}), "
+            f"95% CI [{lo * 100:.1f}, {hi * 100:.1f}]%"
+        )
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval for k successes out of n (the 95% interval by default)."""
+    if n <= 0:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if not 0 <= k <= n:
+        raise ValueError(f"k must be in [0, {n}], got {k}")
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def policy_obs(cfg, obs: dict) -> dict:
+    """Pipeline observation (batched) to the policy's single-step observation in [0, 1] units."""
+    out = {}
+    for k in cfg.obs_keys:
+        v = obs[k]
+        if k == "rgb":
+            v = v.astype(jnp.float32) / 255.0
+        out[k] = v.astype(jnp.float32)
+    return out
+
+
+def _uses_ensemble(cfg) -> bool:
+    return bool(getattr(cfg, "temporal_ensemble", False)) or (
+        type(cfg).__name__ == "ACTConfig" and getattr(cfg, "temporal_ensemble_coeff", 0.01)
+    )
+
+
+def make_rollout(pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None):
+    """A pure function ``(graphdef, params, rest, keys) -> outputs`` rolling out episodes.
+
+    Args:
+        pipeline: an :class:`s2a2_jax.pipeline.Pipeline`.
+        cfg: the policy config (with normalization statistics).
+        n_steps: control steps per episode (700 in the paper).
+        n_video: how many episodes (the first ones) keep their frames for a video.
+        policy_step: optional override ``(obs, t, key) -> action (B, 9)`` in world units
+            (for example a replay of expert actions); the model arguments are then ignored.
+
+    Returns:
+        The function; jit it (``graphdef`` static) or call :func:`evaluate`.
+    """
+    coeff = float(getattr(cfg, "temporal_ensemble_coeff", 0.01))
+    ensemble = _uses_ensemble(cfg)
+
+    def rollout(graphdef, params, rest, keys):
+        n = keys.shape[0]
+        rkeys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)
+        pkey = jax.random.fold_in(keys[0], 1)
+        ps = jax.vmap(pipeline.reset)(rkeys)
+        if policy_step is None:
+            from flax import nnx
+
+            model = nnx.merge(graphdef, params, rest)
+            nobs0 = pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs))
+            ws = pbase.ensemble_init(cfg, nobs0) if ensemble else pbase.queue_init(cfg, nobs0)
+        else:
+            model, ws = None, jnp.zeros(())
+
+        def body(carry, t):
+            ps, ws, done, success, t_done = carry
+            key = jax.random.fold_in(pkey, t)
+            if policy_step is None:
+                nobs = pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs))
+                if ensemble:
+                    ws, a = pbase.ensemble_step(cfg, model, ws, nobs, key, coeff)
+                else:
+                    ws, a = pbase.queue_step(cfg, model, ws, nobs, key)
+                a = pbase.unnormalize_actions(cfg, a)
+            else:
+                a = policy_step(ps.obs, t, key)
+            ps, obs = jax.vmap(pipeline.step)(ps, a)
+            env_done = ps.env.done.astype(bool)
+            env_success = ps.env.metrics["success"].astype(bool)
+            first = env_done & ~done
+            success = jnp.where(first, env_success, success)
+            t_done = jnp.where(first, t + 1, t_done)
+            done = done | env_done
+            frames = {}
+            if n_video:
+                frames = {
+                    "rgb": obs["rgb"][:n_video],
+                    "spatial_map": obs["spatial_map"][:n_video],
+                }
+            return (ps, ws, done, success, t_done), frames
+
+        init = (
+            ps,
+            ws,
+            jnp.zeros((n,), bool),
+            jnp.zeros((n,), bool),
+            jnp.full((n,), n_steps, jnp.int32),
+        )
+        (ps, _, done, success, t_done), frames = jax.lax.scan(body, init, jnp.arange(n_steps))
+        info = ps.env.info
+        return {
+            "success": success,
+            "done": done,
+            "steps_to_done": t_done,
+            "sound_id": info["sound_id"],
+            "source_pos": info["source_pos"],
+            "frames": frames,
+        }
+
+    return rollout
+
+
+def evaluate(
+    pipeline,
+    cfg,
+    model_state,
+    key: jax.Array,
+    n_episodes: int = 100,
+    n_steps: int = 700,
+    n_video: int = 0,
+    policy_step=None,
+) -> EvalResult:
+    """Evaluates a policy on ``n_episodes`` environments in parallel.
+
+    Args:
+        pipeline: the observation pipeline of the task.
+        cfg: policy config (with ``norm_stats``).
+        model_state: ``(graphdef, params, rest)`` from ``policies.base.split(model)``.
+        key: evaluation key; episode ``i`` starts from ``fold_in(key, i)``.
+        n_episodes: parallel episodes (the paper: 100).
+        n_steps: control steps per episode (the paper: 700).
+        n_video: episodes whose frames are returned for a video.
+        policy_step: see :func:`make_rollout`.
+
+    Returns:
+        An :class:`EvalResult`.
+    """
+    if n_episodes < 1 or n_steps < 1:
+        raise ValueError(f"n_episodes and n_steps must be >= 1, got {n_episodes}, {n_steps}")
+    graphdef, params, rest = model_state
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes))
+    fn = jax.jit(make_rollout(pipeline, cfg, n_steps, n_video, policy_step), static_argnums=0)
+    out = jax.device_get(fn(graphdef, params, rest, keys))
+    success = np.asarray(out["success"], bool)
+    k = int(success.sum())
+    records = [
+        {
+            "episode": i,
+            "success": bool(success[i]),
+            "steps": int(out["steps_to_done"][i]),
+            "sound_id": int(out["sound_id"][i]),
+            "source_pos": [float(v) for v in np.asarray(out["source_pos"][i])],
+        }
+        for i in range(n_episodes)
+    ]
+    frames = None
+    if n_video:
+        frames = {k_: np.swapaxes(np.asarray(v), 0, 1) for k_, v in out["frames"].items()}
+    return EvalResult(
+        success=success,
+        steps_to_done=np.asarray(out["steps_to_done"]),
+        success_rate=k / n_episodes,
+        ci95=wilson_interval(k, n_episodes),
+        records=records,
+        frames=frames,
+    )

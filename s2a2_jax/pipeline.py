@@ -1,0 +1,286 @@
+"""The observation pipeline: environment State -> cameras + microphone stream -> front-end -> obs.
+
+``Pipeline(env, audio_config, geometry, obs_config)`` joins the two halves of the simulator that
+never import each other (``envs`` and ``audio``). Per control step (30 Hz):
+
+* the environment steps (physics substeps in one ``lax.scan``);
+* both cameras are rendered at the policy's resolution (``obs["rgb"]``, uint8 (2, H, W, 3));
+* every ``30 / audio_rate_hz`` steps (every third step at the paper's 10 Hz) the next audio hop
+  (``fs / audio_rate_hz`` samples, 0.1 s) is rendered for all microphones with the source where it
+  is now and on or off as the task says (the exploratory task's speed trigger lives in the
+  environment's ``info["source_active"]``), the 1.0 s window advances, and the front-end
+  recomputes the acoustic spatial map and the Spotforming spectrogram (NMF warm-started from the
+  previous update); in between, the features are held.
+
+The observation dict has the policy contract's keys: ``rgb`` uint8 (2, H, W, 3), ``spatial_map``
+float32 (H, W, n_arrays), ``spectrogram`` float32 (H, W), ``state`` float32 (9,).
+
+Everything is pure and jittable; ``jax.vmap`` ``reset`` over keys and ``step`` over states.
+
+Carried state per environment (:class:`PipelineState`, paper setup: 32 microphones, 1.0 s window,
+order-3 room, 224 px, 4 arrays): the microphone stream (1.0 s ring buffer 2.05 MB + reverberant
+tail 0.26 MB), the NMF warm start (257 x 4 bins x 50 components + 50 x 63 frames, about 0.2 MB),
+the held features (spatial map 0.8 MB, spectrogram 0.2 MB in float32), the MJX data (about
+10 kB) and the last observation (including the rendered images, 0.3 MB at 224 px): about 4 MB in
+all, 16 GB for 4096 environments; at 96 px about 3 MB. :func:`state_nbytes` measures it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+CONTROL_HZ = 30
+
+
+@dataclasses.dataclass(frozen=True)
+class ObsConfig:
+    """What the policy observes and how often the audio features update.
+
+    Attributes:
+        image_size: side (px) of the square camera images, map and spectrogram (224 in the paper).
+        audio_rate_hz: acoustic update rate; must divide the 30 Hz control rate (1, 2, 3, 5, 6,
+            10, 15 or 30; the paper uses 10 and its sensitivity analysis sweeps it).
+        render: render the cameras (False leaves ``rgb`` zero, for audio-only studies / speed).
+        sound_seed: seed of the synthesized sounds A and B.
+        random_sound_offset: start each episode at a random point of the looped sound.
+    """
+
+    image_size: int = 224
+    audio_rate_hz: int = 10
+    render: bool = True
+    sound_seed: int = 0
+    random_sound_offset: bool = True
+
+    def __post_init__(self):
+        if not (isinstance(self.image_size, int) and self.image_size >= 8):
+            raise ValueError(f"image_size must be an int >= 8, got {self.image_size!r}")
+        if self.audio_rate_hz not in (1, 2, 3, 5, 6, 10, 15, 30):
+            raise ValueError(
+                f"audio_rate_hz must divide the {CONTROL_HZ} Hz control rate "
+                f"(1, 2, 3, 5, 6, 10, 15, 30), got {self.audio_rate_hz!r}"
+            )
+
+    @property
+    def steps_per_audio_update(self) -> int:
+        return CONTROL_HZ // self.audio_rate_hz
+
+
+@struct.dataclass
+class PipelineState:
+    """Per-environment carried state (vmap adds a leading axis).
+
+    Attributes:
+        env: the environment's ``State``.
+        stream: the microphone stream (``audio.room.StreamState``).
+        frontend: the front-end's carried state (NMF warm start, previous maps).
+        features: the held acoustic features (``spatial_map``, ``spectrogram``, ``peak_xy``).
+        obs: the latest observation dict.
+        t: () int32 control steps since reset.
+        sound_offset: () int32 start sample in the looped sound.
+    """
+
+    env: Any
+    stream: Any
+    frontend: Any
+    features: dict
+    obs: dict
+    t: jax.Array
+    sound_offset: jax.Array
+
+
+class Pipeline:
+    """Environment + cameras + room acoustics + audio front-end, one pure step.
+
+    Args:
+        env: an environment from ``envs.make``.
+        audio_config: an ``audio.frontend.AudioConfig`` (default: the ``sim`` preset at the
+            observation resolution).
+        geometry: an ``audio.arrays.ArrayGeometry`` (default: the simulation layout around the
+            scene's workspace centre in the table plane).
+        obs_config: :class:`ObsConfig`.
+        room: an ``audio.room.ShoeBox`` (default: the paper's 10 x 10 x 3 m room, order 3).
+    """
+
+    def __init__(self, env, audio_config=None, geometry=None, obs_config=None, room=None):
+        from audio import arrays, frontend, sources
+        from audio import room as room_mod
+        from envs import scene
+
+        self.env = env
+        self.obs_config = obs_config or ObsConfig()
+        oc = self.obs_config
+        if geometry is None:
+            geometry = arrays.sim_layout(center_xy=scene.WORKSPACE_CENTER_XY_M, z=scene.TABLE_Z_M)
+        self.geometry = geometry
+        if audio_config is None:
+            audio_config = frontend.AudioConfig.preset("sim")
+        audio_config = _with_size(audio_config, oc.image_size)
+        self.audio_config = audio_config
+        self.room = room or room_mod.ShoeBox(
+            size_m=scene.ROOM_SIZE_M, absorption=DEFAULT_ABSORPTION, max_order=3, fs=16000
+        )
+        fs = self.room.fs
+        self.hop = int(round(fs / oc.audio_rate_hz))
+        self.window_samples = int(round(fs * _window_s(audio_config)))
+        # The ring buffer holds a whole number of hops >= the window; the front-end reads the
+        # last ``window_samples`` of it (exact at rates dividing fs, e.g. 10 Hz: 10 hops).
+        n_hops = -(-self.window_samples // self.hop)
+        self._stream0 = room_mod.init_stream(
+            self.room, geometry.mic_pos, hop=self.hop, window_s=n_hops * self.hop / fs
+        )
+        self._room_mod = room_mod
+        self.frontend = frontend.FrontEnd(audio_config, geometry)
+        self._fe0 = self.frontend.init(None)
+        self.sounds = jnp.asarray(_sound_table(sources, fs, oc.sound_seed))
+        self._render = None
+        if oc.render:
+            import envs
+
+            self._render = envs.render
+
+    # -- pieces ------------------------------------------------------------------------------
+
+    def _images(self, env_state) -> jax.Array:
+        s = self.obs_config.image_size
+        if self._render is None:
+            return jnp.zeros((2, s, s, 3), jnp.uint8)
+        return self._render(self.env, env_state, size=(s, s))
+
+    def _audio_update(self, stream, fe_state, env_state, t_update, offset):
+        info = env_state.info
+        sid = jnp.asarray(info["sound_id"], jnp.int32)
+        start = offset + t_update * self.hop
+        n = self.sounds.shape[1]
+        idx = (start + jnp.arange(self.hop)) % n
+        block = self.sounds[sid, idx]
+        stream, _ = self._room_mod._render_block_core(
+            self.room, stream, info["source_pos"], info["source_active"], block
+        )
+        window = self._room_mod.read_window(stream)[:, -self.window_samples :]
+        fe_state, feats = self.frontend.update(fe_state, window)
+        keep = ("spatial_map", "spectrogram", "peak_xy")
+        return stream, fe_state, {k: feats[k] for k in keep}
+
+    def _obs(self, env_state, features) -> dict:
+        return {
+            "rgb": self._images(env_state),
+            "spatial_map": features["spatial_map"].astype(jnp.float32),
+            "spectrogram": features["spectrogram"].astype(jnp.float32),
+            "state": env_state.obs["state"].astype(jnp.float32),
+        }
+
+    # -- public API ----------------------------------------------------------------------------
+
+    @staticmethod
+    def env_key(key: jax.Array) -> jax.Array:
+        """The key ``reset(key)`` passes to ``env.reset`` (to replay an expert's episode)."""
+        return jax.random.split(key)[0]
+
+    def reset(self, key: jax.Array) -> PipelineState:
+        """Starts an episode; the first audio update happens at reset (features of the first
+        hop), so the first observation already carries acoustic features."""
+        k_env, k_off = jax.random.split(key)
+        env_state = self.env.reset(k_env)
+        n = self.sounds.shape[1]
+        offset = (
+            jax.random.randint(k_off, (), 0, n)
+            if self.obs_config.random_sound_offset
+            else jnp.zeros((), jnp.int32)
+        )
+        stream, fe_state, feats = self._audio_update(
+            self._stream0, self._fe0, env_state, jnp.zeros((), jnp.int32), offset
+        )
+        return PipelineState(
+            env=env_state,
+            stream=stream,
+            frontend=fe_state,
+            features=feats,
+            obs=self._obs(env_state, feats),
+            t=jnp.zeros((), jnp.int32),
+            sound_offset=offset.astype(jnp.int32),
+        )
+
+    def step(self, ps: PipelineState, action: jax.Array):
+        """One control step. Returns ``(new_state, obs)``."""
+        env_state = self.env.step(ps.env, action)
+        t = ps.t + 1
+        k = self.obs_config.steps_per_audio_update
+
+        def update(args):
+            stream, fe, _feats = args
+            return self._audio_update(stream, fe, env_state, t // k, ps.sound_offset)
+
+        def hold(args):
+            return args
+
+        stream, fe_state, feats = jax.lax.cond(
+            t % k == 0, update, hold, (ps.stream, ps.frontend, ps.features)
+        )
+        obs = self._obs(env_state, feats)
+        new = PipelineState(
+            env=env_state,
+            stream=stream,
+            frontend=fe_state,
+            features=feats,
+            obs=obs,
+            t=t,
+            sound_offset=ps.sound_offset,
+        )
+        return new, obs
+
+    def rollout_actions(self, key: jax.Array, actions: jax.Array):
+        """Replays ``actions`` (T, 9) from ``reset(key)``; returns per-step observations and
+        acoustic-scene info, each with a leading T axis (the observation *before* each action is
+        at index t: ``obs[0]`` is the reset observation)."""
+        ps = self.reset(key)
+
+        def body(ps, a):
+            rec = {
+                "obs": ps.obs,
+                "source_pos": ps.env.info["source_pos"],
+                "source_active": ps.env.info["source_active"],
+                "peak_xy": ps.features["peak_xy"],
+                "success": ps.env.metrics["success"],
+                "done": ps.env.done,
+                "sound_id": ps.env.info["sound_id"],
+            }
+            ps, _ = self.step(ps, a)
+            return ps, rec
+
+        return jax.lax.scan(body, ps, actions)
+
+
+#: Energy absorption of the room's walls. The paper does not give it; 0.3 is a furnished room
+#: (RT60 about 0.5 s in a 10 x 10 x 3 m room by Sabine's formula).
+DEFAULT_ABSORPTION = 0.3
+
+
+def _with_size(audio_config, size: int):
+    """The audio config with its map and spectrogram at ``size`` x ``size`` px."""
+    return dataclasses.replace(
+        audio_config, map_height=size, map_width=size, spec_height=size, spec_width=size
+    )
+
+
+def _window_s(audio_config) -> float:
+    return float(audio_config.window_s)
+
+
+def _sound_table(sources, fs: int, seed: int) -> np.ndarray:
+    a = np.asarray(sources.sound_a(fs=fs, seed=seed), np.float32)
+    b = np.asarray(sources.sound_b(fs=fs, seed=seed), np.float32)
+    n = min(len(a), len(b))
+    return np.stack([a[:n], b[:n]])
+
+
+def state_nbytes(pipeline: Pipeline, key=None) -> int:
+    """Bytes of one environment's carried :class:`PipelineState`."""
+    key = jax.random.key(0) if key is None else key
+    shapes = jax.eval_shape(pipeline.reset, key)
+    return int(sum(np.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shapes)))

@@ -1,0 +1,65 @@
+"""The observation pipeline: shapes, the 30 Hz / 10 Hz schedule, localization through the stack."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from s2a2_jax.pipeline import ObsConfig, Pipeline
+
+N_STEPS = 36  # 1.2 s: the 1.0 s window fills after 30 control steps
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    env = envs.make("localization")
+    pipe = Pipeline(env, obs_config=ObsConfig(image_size=16))
+    key = jax.random.key(3)
+    ps0 = jax.jit(pipe.reset)(key)
+    hold = jnp.tile(ps0.env.data.qpos[:9], (N_STEPS, 1))  # hold the start pose
+    _, rec = jax.jit(pipe.rollout_actions)(key, hold)
+    return pipe, jax.device_get(rec)
+
+
+def test_obs_shapes_and_dtypes(rollout):
+    pipe, rec = rollout
+    o = rec["obs"]
+    assert o["rgb"].shape == (N_STEPS, 2, 16, 16, 3) and o["rgb"].dtype == np.uint8
+    assert o["spatial_map"].shape == (N_STEPS, 16, 16, 4) and o["spatial_map"].dtype == np.float32
+    assert o["spectrogram"].shape == (N_STEPS, 16, 16)
+    assert o["state"].shape == (N_STEPS, 9)
+    for k, v in o.items():
+        assert np.all(np.isfinite(v.astype(np.float64))), k
+    # The cameras see something (not a blank frame) and the two views differ.
+    assert o["rgb"][0].std() > 5
+    assert np.abs(o["rgb"][0, 0].astype(int) - o["rgb"][0, 1].astype(int)).mean() > 1
+
+
+def test_audio_updates_every_third_step_and_holds_between(rollout):
+    _, rec = rollout
+    m = rec["obs"]["spatial_map"]
+    s = rec["obs"]["spectrogram"]
+    for t in range(1, N_STEPS):
+        same = np.array_equal(m[t], m[t - 1]) and np.array_equal(s[t], s[t - 1])
+        if t % 3:
+            assert same, f"features changed at step {t}, between audio updates"
+    # Updates do change the features once the window carries sound.
+    changed = [not np.array_equal(s[t], s[t - 1]) for t in range(3, N_STEPS, 3)]
+    assert sum(changed) >= len(changed) - 2
+
+
+def test_peak_follows_the_sounding_object(rollout):
+    """Once the 1.0 s window holds sound, the spatial-map peak sits on the sounding object."""
+    _, rec = rollout
+    err = np.linalg.norm(rec["peak_xy"][30:] - rec["source_pos"][30:, :2], axis=-1)
+    assert np.all(rec["source_active"][30:])
+    assert np.median(err) < 0.02 and err.max() < 0.05, err
+
+
+def test_obs_config_validation():
+    with pytest.raises(ValueError, match="audio_rate_hz must divide"):
+        ObsConfig(audio_rate_hz=7)
+    with pytest.raises(ValueError, match="image_size"):
+        ObsConfig(image_size=4)
+    assert ObsConfig(audio_rate_hz=5).steps_per_audio_update == 6
