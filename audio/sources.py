@@ -4,7 +4,8 @@ The paper plays recordings we do not have, so both sounds are synthesized determ
 seed (same seed, same samples, on every platform: numpy's PCG64 drives all randomness):
 
 * sound A: calls of 3 to 6 short frequency sweeps (60-140 ms, between 2 and 6 kHz, up or down,
-  with a weaker second harmonic) under smooth envelopes, separated by short gaps, then a pause;
+  with a weaker second harmonic where it stays below 0.45 fs) under smooth envelopes, separated
+  by short gaps, then a pause;
 * sound B: a band-limited square-like tone (odd and some even harmonics of a 300-500 Hz
   fundamental, up to 7 kHz) switched on and off with short ramps.
 
@@ -64,7 +65,9 @@ def sound_a(seed: int = 0, fs: int = 16000, duration_s: float = 2.0) -> np.ndarr
             # linear sweep from f0 to f1: phase = 2 pi (f0 t + (f1 - f0) t^2 / (2 dur))
             phase = 2 * np.pi * (f0 * tt + (f1 - f0) * tt**2 / (2 * dur))
             env = np.sin(np.pi * np.arange(m) / m) ** 2 * np.exp(-tt / (0.6 * dur))
-            chirp = np.sin(phase) + 0.3 * np.sin(2 * phase + rng.uniform(0, 2 * np.pi))
+            # a weaker second harmonic where it stays below the band edge (no aliasing)
+            h2 = 0.3 if 2 * max(f0, f1) < f_cap else 0.0
+            chirp = np.sin(phase) + h2 * np.sin(2 * phase + rng.uniform(0, 2 * np.pi))
             a = int(t_s * fs)
             out[a : a + m] += rng.uniform(0.6, 1.0) * env * chirp
             t_s += dur + rng.uniform(0.03, 0.08)
