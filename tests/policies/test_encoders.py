@@ -1,0 +1,175 @@
+"""ResNet-18 vs a PyTorch ResNet-18 built here from torch.nn layers (no torchvision, no download),
+spatial softmax and positional encodings vs numpy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from policies import encoders as E
+from policies.base import Buffer, count_params
+
+torch = pytest.importorskip("torch")
+nn = torch.nn
+
+
+class TorchBlock(nn.Module):
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
+
+    def forward(self, x):
+        y = torch.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        return torch.relu(y + (x if self.downsample is None else self.downsample(x)))
+
+
+class TorchResNet18(nn.Module):
+    """torchvision's resnet18 layout and parameter names, trunk only (no avgpool / fc)."""
+
+    def __init__(self, c_in=3):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        c = 64
+        for i, w in enumerate((64, 128, 256, 512)):
+            s = 1 if i == 0 else 2
+            setattr(self, f"layer{i + 1}", nn.Sequential(TorchBlock(c, w, s), TorchBlock(w, w, 1)))
+            c = w
+
+    def forward(self, x):
+        x = self.maxpool(torch.relu(self.bn1(self.conv1(x))))
+        for i in range(1, 5):
+            x = getattr(self, f"layer{i}")(x)
+        return x
+
+
+@pytest.fixture(scope="module")
+def torch_net():
+    torch.manual_seed(0)
+    net = TorchResNet18()
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, nn.BatchNorm2d):  # non-trivial statistics and affines
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+    return net.eval()
+
+
+def _state_dict(net):
+    sd = {k: v.detach().numpy() for k, v in net.state_dict().items()}
+    sd["fc.weight"] = np.zeros((1000, 512), np.float32)  # torchvision files carry fc: ignored
+    sd["fc.bias"] = np.zeros((1000,), np.float32)
+    return sd
+
+
+def test_param_count_matches_torchvision(torch_net):
+    n_torch = sum(p.numel() for p in torch_net.parameters())
+    assert n_torch == 11_176_512  # torchvision resnet18: 11,689,512 minus fc (513,000)
+    m = E.ResNet18(3, "bn", rngs=nnx.Rngs(0))
+    assert count_params(nnx.state(m, nnx.Param)) == n_torch
+    frozen = E.ResNet18(3, "frozen_bn", rngs=nnx.Rngs(0))
+    n_conv = sum(p.numel() for k, p in torch_net.named_parameters() if p.ndim == 4)
+    assert count_params(nnx.state(frozen, nnx.Param)) == n_conv
+
+
+@pytest.mark.parametrize("norm", ["frozen_bn", "bn"])
+def test_torchvision_weights_reproduce_features(torch_net, norm, tmp_path):
+    x = np.random.default_rng(1).normal(size=(2, 3, 72, 56)).astype(np.float32)
+    with torch.no_grad():
+        ref = torch_net(torch.from_numpy(x)).numpy().transpose(0, 2, 3, 1)
+    m = E.ResNet18(3, norm, rngs=nnx.Rngs(0))
+    path = tmp_path / "resnet18.npz"
+    np.savez(path, **_state_dict(torch_net))
+    E.load_torchvision_resnet18(m, path)
+    out = np.asarray(
+        jax.jit(lambda m, x: m(x, train=False))(m, jnp.asarray(x.transpose(0, 2, 3, 1)))
+    )
+    assert out.shape == ref.shape == (2, 3, 2, 512)
+    assert np.abs(ref).max() > 0.1  # a real comparison, not of zeros
+    np.testing.assert_allclose(out, ref, atol=1e-4, rtol=0)
+
+
+def test_missing_key_and_other_in_channels(torch_net):
+    sd = _state_dict(torch_net)
+    m = E.ResNet18(3, "frozen_bn", rngs=nnx.Rngs(0))
+    broken = {k: v for k, v in sd.items() if k != "layer3.1.bn2.running_var"}
+    with pytest.raises(ValueError, match="layer3.1.bn2.running_var"):
+        E.load_torchvision_resnet18(m, broken)
+    m4 = E.ResNet18(4, "frozen_bn", rngs=nnx.Rngs(0))
+    stem = np.asarray(m4.stem.conv.kernel[...]).copy()
+    E.load_torchvision_resnet18(m4, sd)  # 4-channel stem keeps its init, the rest loads
+    np.testing.assert_array_equal(np.asarray(m4.stem.conv.kernel[...]), stem)
+    np.testing.assert_allclose(
+        np.asarray(m4.blocks[7].c2.bn.var[...]), sd["layer4.1.bn2.running_var"]
+    )
+    assert isinstance(m4.blocks[7].c2.bn.var, Buffer)
+    with pytest.raises(ValueError, match="does not exist"):
+        E.load_torchvision_resnet18(m4, "/nonexistent/weights.npz")
+
+
+def test_trainable_bn_updates_running_stats_like_torch():
+    rng = np.random.default_rng(2)
+    x = rng.normal(1.0, 2.0, size=(4, 5, 6, 8)).astype(np.float32)
+    bn = E.BatchNorm(8)
+    y = bn(jnp.asarray(x), train=True)
+    tb = nn.BatchNorm2d(8).train()
+    ty = tb(torch.from_numpy(x.transpose(0, 3, 1, 2))).detach().numpy().transpose(0, 2, 3, 1)
+    np.testing.assert_allclose(np.asarray(y), ty, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(bn.mean[...]), tb.running_mean.numpy(), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(bn.var[...]), tb.running_var.numpy(), atol=1e-5)
+
+
+def test_group_norm_matches_torch():
+    x = np.random.default_rng(3).normal(size=(2, 5, 7, 32)).astype(np.float32)
+    gn = E.GroupNorm(32, 2)
+    ref = nn.GroupNorm(2, 32)(torch.from_numpy(x.transpose(0, 3, 1, 2))).detach().numpy()
+    np.testing.assert_allclose(np.asarray(gn(jnp.asarray(x))), ref.transpose(0, 2, 3, 1), atol=1e-5)
+
+
+def test_spatial_softmax_finds_peaks():
+    h, w, k = 5, 7, 3
+    ss = E.SpatialSoftmax(k, k, rngs=nnx.Rngs(0))
+    ss.proj.kernel[...] = jnp.eye(k)[None, None]
+    ss.proj.bias[...] = jnp.zeros(k)
+    feat = np.zeros((1, h, w, k), np.float32)
+    peaks = [(0, 0), (4, 6), (2, 3)]
+    for c, (i, j) in enumerate(peaks):
+        feat[0, i, j, c] = 50.0
+    kp = np.asarray(ss(jnp.asarray(feat)))[0]
+    want = [(np.linspace(-1, 1, w)[j], np.linspace(-1, 1, h)[i]) for i, j in peaks]
+    np.testing.assert_allclose(kp, want, atol=1e-4)
+    # uniform map -> centre
+    kp0 = np.asarray(ss(jnp.zeros((1, h, w, k))))
+    np.testing.assert_allclose(kp0, 0.0, atol=1e-6)
+
+
+def test_conv_tokens_and_2d_positions():
+    h, w, d = 3, 4, 16
+    pos = np.asarray(E.sinusoidal_2d(h, w, d)).reshape(h, w, d)
+    # first half depends only on the row, second only on the column; all positions distinct
+    assert np.allclose(pos[:, :1, : d // 2], pos[:, :, : d // 2])
+    assert np.allclose(pos[:1, :, d // 2 :], pos[:, :, d // 2 :])
+    flat = pos.reshape(h * w, d)
+    dist = np.linalg.norm(flat[:, None] - flat[None], axis=-1)
+    assert dist[~np.eye(h * w, dtype=bool)].min() > 1e-3
+    y = (np.arange(1, h + 1) / h * 2 * np.pi)[:, None] / 10_000 ** (
+        2 * (np.arange(d // 2) // 2) / (d // 2)
+    )
+    ref_y = np.where(np.arange(d // 2) % 2 == 0, np.sin(y), np.cos(y))
+    np.testing.assert_allclose(pos[:, 0, : d // 2], ref_y, atol=1e-5)
+    ct = E.ConvTokens(8, d, rngs=nnx.Rngs(0))
+    tok, p = ct(jnp.ones((2, h, w, 8)))
+    assert tok.shape == (2, h * w, d) and p.shape == (h * w, d)
