@@ -54,8 +54,9 @@ class AudioConfig:
     """Sources assumed by MUSIC (paper: 3 in simulation, 1 on the robot)."""
     n_azimuths: int = 360
     """Uniform azimuth grid of MUSIC (pyroomacoustics' default, 1 degree)."""
-    music_freq_hz: tuple[float, float] = (500.0, 4000.0)
-    """MUSIC band [f0, f1) in Hz (our choice: pyroomacoustics' default ``freq_range``)."""
+    music_freq_hz: tuple[float, float] = (1000.0, 6000.0)
+    """MUSIC band [f0, f1) in Hz (our choice: below the 6.4 kHz spatial-aliasing limit of the
+    2.7 cm neighbour spacing; localized better than pyroomacoustics' default 500-4000 Hz)."""
     frequency_normalization: bool = False
     """Divide each bin's pseudo-spectrum by its maximum (robot: the per-frequency normalization)."""
     doa_normalization: str = "log_sum"

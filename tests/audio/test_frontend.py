@@ -166,3 +166,58 @@ def test_config_presets_and_errors():
         dataclasses.replace(sim, map_variant="F")
     with pytest.raises(ValueError, match="music_freq_hz"):
         dataclasses.replace(sim, music_freq_hz=(5000.0, 100.0))
+
+
+@pytest.mark.slow
+def test_variant_d_carries_the_map_history(rng):
+    geom = arrays.sim_layout(n_arrays=2)
+    cfg = dataclasses.replace(
+        frontend.AudioConfig.preset("sim"),
+        map_variant="D",
+        map_height=32,
+        map_width=32,
+        spec_height=16,
+        spec_width=16,
+        window_s=0.25,
+        n_azimuths=90,
+        nmf_components=6,
+        temporal_alpha=0.3,
+    )
+    fe = frontend.FrontEnd(cfg, geom)
+    w = rng.standard_normal((2, geom.n_mics, cfg.n_samples)).astype(np.float32)
+    update = jax.jit(fe.update)
+    s1, f1 = update(fe.init(2), w)
+    s2, f2 = update(s1, np.stack([w[1], w[1]]))
+    m1, m2 = np.asarray(f1["spatial_map"]), np.asarray(f2["spatial_map"])
+    assert m1.shape == (2, 32, 32, 2) and f1["spectrogram"].shape == (2, 16, 16)
+    np.testing.assert_allclose(m2[0], 0.3 * m1[1] + 0.7 * m1[0], rtol=1e-4, atol=1e-8)
+    np.testing.assert_allclose(m2[1], m1[1], rtol=1e-4, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(s2["prev_map"]), m2)
+
+
+@pytest.mark.slow
+def test_real_preset_localizes():
+    geom = arrays.real_layout(center_xy=(5.0, 5.0), z=0.75)
+    cfg = frontend.AudioConfig.preset("real")
+    rng = np.random.default_rng(7)
+    pos = np.array(
+        [[5.0 + rng.uniform(-0.5, 0.5), 5.0 + rng.uniform(-0.25, 0.25), 0.75] for _ in range(3)]
+    )
+    sigs = [chirp_call(rng, FS + 6000), buzz(rng, FS + 6000), chirp_call(rng, FS + 6000)]
+    wins = np.stack([render(geom, [p], [s]) for p, s in zip(pos, sigs, strict=True)])
+    out = jax.jit(lambda w: frontend.process(w, geom, cfg))(wins)
+    err = np.linalg.norm(np.asarray(out["peak_xy"]) - pos[:, :2], axis=-1)
+    assert np.all(err < 0.02), err
+    doa = np.asarray(out["doa"])
+    assert doa.min() >= 0 and doa.max() <= 1
+    assert np.all(np.isfinite(np.asarray(out["spectrogram"])))
+
+
+def test_any_number_of_arrays_builds():
+    cfg = dataclasses.replace(frontend.AudioConfig.preset("sim"), n_azimuths=36, map_height=8)
+    for n in range(1, 9):
+        fe = frontend.FrontEnd(cfg, arrays.sim_layout(n_arrays=n))
+        assert fe.n_map_channels == n
+        assert fe.init(3)["H"].shape == (3, 50, n * cfg.n_frames)
+    with pytest.raises(ValueError, match="num_src"):
+        frontend.FrontEnd(dataclasses.replace(cfg, num_src=8), arrays.sim_layout())
