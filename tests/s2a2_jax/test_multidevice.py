@@ -1,0 +1,91 @@
+"""Data parallelism: training on 4 (forced host) CPU devices matches 1 device.
+
+The subprocess sets ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` before importing JAX,
+trains the tiny policy of test_trainer.py with the same seeds and batches on a 1-device mesh and
+on the 4-device mesh (batch sharded along "data", parameters replicated), and writes both final
+states; this process also reloads the 4-device checkpoint on its single device.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+
+SCRIPT = textwrap.dedent(
+    """
+    import sys
+    sys.path.insert(0, {here!r})
+    import jax
+    import numpy as np
+    from test_trainer import make_batches, tiny_config, leaves
+    from s2a2_jax import trainer as T
+
+    devices = jax.devices()
+    assert len(devices) == 4, devices
+    cfg = tiny_config()
+    data = make_batches(cfg, 3, batch_size=8)
+    kw = dict(seeds=(0, 1), progress=False, log_every=1)
+    one = T.Trainer(cfg, devices=devices[:1], **kw).fit(list(data), 3)
+    tr4 = T.Trainer(cfg, devices=devices, run_dir={run!r}, checkpoint_every=0, **kw)
+    four = tr4.fit(list(data), 3)
+    for x in jax.tree.leaves(four.state):
+        assert x.sharding.is_fully_replicated and len(x.sharding.device_set) == 4
+    b = tr4._device_batch(data[0])
+    shard = b["actions"].addressable_shards[0].data.shape
+    assert shard[0] == 2 and len(b["actions"].sharding.device_set) == 4, shard
+    np.savez({out!r}, *leaves(one.state.params), *leaves(four.state.params))
+    np.save({out_loss!r}, np.stack([one.metrics["loss"], four.metrics["loss"]]))
+    print("n_params_leaves", len(leaves(one.state.params)))
+    """
+)
+
+
+@pytest.mark.slow
+def test_four_devices_match_one(tmp_path):
+    out, out_loss, run = tmp_path / "params.npz", tmp_path / "loss.npy", tmp_path / "run"
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    ).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    code = SCRIPT.format(here=str(HERE), run=str(run), out=str(out), out_loss=str(out_loss))
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    n = int(proc.stdout.split("n_params_leaves")[1].split()[0])
+    arrays = np.load(out)
+    one = [arrays[f"arr_{i}"] for i in range(n)]
+    four = [arrays[f"arr_{i + n}"] for i in range(n)]
+    for a, b in zip(one, four, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # the two seeds trained differently (the comparison is not trivially equal)
+    assert not np.allclose(one[0][0], one[0][1])
+    losses = np.load(out_loss)
+    np.testing.assert_allclose(losses[0], losses[1], rtol=1e-5)
+
+    # the 4-device checkpoint loads on this process's single device
+    from s2a2_jax import trainer as T
+
+    ck = T.load_checkpoint(run)
+    assert ck.step == 3 and ck.seeds == [0, 1]
+    import jax
+
+    got = [np.asarray(x) for x in jax.tree.leaves(ck.model_state["params"])]
+    for a, b in zip(got, four, strict=True):
+        np.testing.assert_array_equal(a, b)
