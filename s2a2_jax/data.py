@@ -4,8 +4,9 @@ On-disk format (one folder per task and resolution, ``<data_dir>/<task>_<size>px
 
     dataset.json            format, version, task, resolution, field specs, per-episode records
                             (seed, length, sound id, source positions, success), failed count
-    stats.npz               normalization statistics (mean/std/min/max of state and action,
-                            per-channel mean/std of the images), computed once after collection
+    stats.npz               normalization statistics (mean/std/min/max of state, actions and,
+                            per channel, rgb, spatial map, spectrogram), computed once after
+                            collection, in the layout of ``policies.base.NormStats.from_dict``
     episodes/000017/        one folder per stored (successful) episode, written under a temporary
                             name and renamed into place, so a killed run never leaves a partial one
         state.npy           float32 (T, 9)          memory-mapped on load
@@ -340,39 +341,42 @@ class Dataset:
 
 
 def compute_stats(ds_root: Path, episodes: list[dict], max_image_samples: int = 256) -> dict:
-    """Mean/std/min/max of state and action over every step, per-channel image mean/std."""
-    states, actions = [], []
-    rgb_sum = np.zeros(3)
-    rgb_sq = np.zeros(3)
-    n_px = 0
+    """Normalization statistics in the policies' layout (``policies.base.NormStats.from_dict``).
+
+    ``state`` and ``actions``: mean/std/min/max per dimension over every stored step. ``rgb``
+    (per colour channel, in [0, 1]), ``spatial_map`` (per array channel) and ``spectrogram`` (one
+    scalar): the same over up to ``max_image_samples`` frames drawn evenly from all episodes.
+    """
     rng = np.random.default_rng(0)
+    states, actions = [], []
+    frames: dict[str, list[np.ndarray]] = {"rgb": [], "spatial_map": [], "spectrogram": []}
+    per_ep = max(1, max_image_samples // max(1, len(episodes)))
     for ep in episodes:
         d = ds_root / "episodes" / f"{ep['index']:06d}"
         states.append(np.load(d / "state.npy"))
         actions.append(np.load(d / "action.npy"))
-        rgb = ChunkedArray(d / "rgb.chk")
-        k = min(len(rgb), max(1, max_image_samples // max(1, len(episodes))))
-        frames = rgb.rows(rng.choice(len(rgb), size=k, replace=False)).astype(np.float64) / 255.0
-        rgb_sum += frames.reshape(-1, 3).sum(0)
-        rgb_sq += (frames.reshape(-1, 3) ** 2).sum(0)
-        n_px += frames.reshape(-1, 3).shape[0]
-    s = np.concatenate(states)
-    a = np.concatenate(actions)
-    rgb_mean = rgb_sum / n_px
-    rgb_std = np.sqrt(np.maximum(rgb_sq / n_px - rgb_mean**2, 1e-12))
+        for name in frames:
+            arr = ChunkedArray(d / f"{name}.chk")
+            k = min(len(arr), per_ep)
+            rows = arr.rows(np.sort(rng.choice(len(arr), size=k, replace=False)))
+            frames[name].append(rows.astype(np.float32) / 255.0)
 
-    def block(x):
+    def block(x, channel_axes):
+        x = np.asarray(x, np.float64)
+        axes = tuple(range(x.ndim - channel_axes))
         return {
-            "mean": x.mean(0).astype(np.float32),
-            "std": x.std(0).astype(np.float32),
-            "min": x.min(0).astype(np.float32),
-            "max": x.max(0).astype(np.float32),
+            "mean": np.atleast_1d(x.mean(axes)).astype(np.float32),
+            "std": np.atleast_1d(x.std(axes)).astype(np.float32),
+            "min": np.atleast_1d(x.min(axes)).astype(np.float32),
+            "max": np.atleast_1d(x.max(axes)).astype(np.float32),
         }
 
     return {
-        "state": block(s),
-        "action": block(a),
-        "rgb": {"mean": rgb_mean.astype(np.float32), "std": rgb_std.astype(np.float32)},
+        "state": block(np.concatenate(states), 1),
+        "actions": block(np.concatenate(actions), 1),
+        "rgb": block(np.concatenate(frames["rgb"]), 1),
+        "spatial_map": block(np.concatenate(frames["spatial_map"]), 1),
+        "spectrogram": block(np.concatenate(frames["spectrogram"]), 0),
     }
 
 

@@ -75,12 +75,6 @@ def policy_obs(cfg, obs: dict) -> dict:
     return out
 
 
-def _uses_ensemble(cfg) -> bool:
-    return bool(getattr(cfg, "temporal_ensemble", False)) or (
-        type(cfg).__name__ == "ACTConfig" and getattr(cfg, "temporal_ensemble_coeff", 0.01)
-    )
-
-
 def make_rollout(pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None):
     """A pure function ``(graphdef, params, rest, keys) -> outputs`` rolling out episodes.
 
@@ -95,8 +89,6 @@ def make_rollout(pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None
     Returns:
         The function; jit it (``graphdef`` static) or call :func:`evaluate`.
     """
-    coeff = float(getattr(cfg, "temporal_ensemble_coeff", 0.01))
-    ensemble = _uses_ensemble(cfg)
 
     def rollout(graphdef, params, rest, keys):
         n = keys.shape[0]
@@ -108,7 +100,7 @@ def make_rollout(pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None
 
             model = nnx.merge(graphdef, params, rest)
             nobs0 = pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs))
-            ws = pbase.ensemble_init(cfg, nobs0) if ensemble else pbase.queue_init(cfg, nobs0)
+            ws = cfg.exec_init(nobs0)
         else:
             model, ws = None, jnp.zeros(())
 
@@ -117,10 +109,7 @@ def make_rollout(pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None
             key = jax.random.fold_in(pkey, t)
             if policy_step is None:
                 nobs = pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs))
-                if ensemble:
-                    ws, a = pbase.ensemble_step(cfg, model, ws, nobs, key, coeff)
-                else:
-                    ws, a = pbase.queue_step(cfg, model, ws, nobs, key)
+                ws, a = cfg.exec_step(model, ws, nobs, key)
                 a = pbase.unnormalize_actions(cfg, a)
             else:
                 a = policy_step(ps.obs, t, key)
@@ -169,6 +158,7 @@ def evaluate(
     n_steps: int = 700,
     n_video: int = 0,
     policy_step=None,
+    compiled=None,
 ) -> EvalResult:
     """Evaluates a policy on ``n_episodes`` environments in parallel.
 
@@ -181,6 +171,8 @@ def evaluate(
         n_steps: control steps per episode (the paper: 700).
         n_video: episodes whose frames are returned for a video.
         policy_step: see :func:`make_rollout`.
+        compiled: a ``jax.jit`` of :func:`make_rollout` with the same arguments, to reuse its
+            compilation across calls (the trainer's periodic evaluation does).
 
     Returns:
         An :class:`EvalResult`.
@@ -189,7 +181,9 @@ def evaluate(
         raise ValueError(f"n_episodes and n_steps must be >= 1, got {n_episodes}, {n_steps}")
     graphdef, params, rest = model_state
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes))
-    fn = jax.jit(make_rollout(pipeline, cfg, n_steps, n_video, policy_step), static_argnums=0)
+    fn = compiled or jax.jit(
+        make_rollout(pipeline, cfg, n_steps, n_video, policy_step), static_argnums=0
+    )
     out = jax.device_get(fn(graphdef, params, rest, keys))
     success = np.asarray(out["success"], bool)
     k = int(success.sum())

@@ -67,7 +67,7 @@ def test_dataset_roundtrip(tmp_path):
     allstate = np.concatenate([e["state"] for e in eps])
     np.testing.assert_allclose(ds.stats["state"]["mean"], allstate.mean(0), rtol=1e-5)
     np.testing.assert_allclose(
-        ds.stats["action"]["max"], np.concatenate([e["action"] for e in eps]).max(0)
+        ds.stats["actions"]["max"], np.concatenate([e["action"] for e in eps]).max(0)
     )
 
 
