@@ -90,6 +90,14 @@ class RenderSpec:
         geom_rgb: (G, 3) float32 colours in [0, 1].
         cam_ids: MuJoCo ids of the cameras, in output order.
         cam_fovy_deg: (n_cam,) vertical field of view in degrees.
+        static_index: (Gs,) indices into ``geom_ids`` of geoms welded to the world, whose nearest
+            hit is precomputed per pixel; empty unless every camera is fixed to the world and the
+            model was a ``mujoco.MjModel`` (poses from its ``mj_forward``).
+        static_geom_pos: (Gs, 3) float64 world positions of those geoms.
+        static_geom_mat: (Gs, 3, 3) float64 their rotations.
+        static_cam_pos: (n_cam, 3) float64 camera positions (zeros when ``static_index`` is
+            empty).
+        static_cam_mat: (n_cam, 3, 3) float64 camera rotations.
     """
 
     geom_ids: np.ndarray
@@ -98,6 +106,11 @@ class RenderSpec:
     geom_rgb: np.ndarray
     cam_ids: tuple[int, ...]
     cam_fovy_deg: np.ndarray
+    static_index: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    static_geom_pos: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    static_geom_mat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3, 3)))
+    static_cam_pos: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    static_cam_mat: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3, 3)))
 
 
 def _static(x: Any, field: str) -> np.ndarray:
@@ -206,6 +219,42 @@ def build_spec(
         geom_rgb=np.clip(np.asarray(rgbs, np.float32).reshape(-1, 3), 0.0, 1.0),
         cam_ids=tuple(cam_ids),
         cam_fovy_deg=fovy,
+        **_static_part(model, ids, cam_ids),
+    )
+
+
+def _static_part(model: Any, geom_ids: list[int], cam_ids: list[int]) -> dict[str, np.ndarray]:
+    """Which drawn geoms never move relative to fixed cameras, and their poses (MjModel only)."""
+    import mujoco
+
+    if not isinstance(model, mujoco.MjModel) or not geom_ids:
+        return {}
+    weld, parent, mocap = model.body_weldid, model.body_parentid, model.body_mocapid
+
+    def fixed(body: int) -> bool:
+        if weld[body] != 0:
+            return False
+        while body != 0:  # a mocap body (or a child of one) moves without joints
+            if mocap[body] >= 0:
+                return False
+            body = parent[body]
+        return True
+
+    fixed_mode = int(mujoco.mjtCamLight.mjCAMLIGHT_FIXED)
+    if not all(model.cam_mode[c] == fixed_mode and fixed(model.cam_bodyid[c]) for c in cam_ids):
+        return {}
+    static = [j for j, g in enumerate(geom_ids) if fixed(model.geom_bodyid[g])]
+    if not static:
+        return {}
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    g = np.asarray(geom_ids)[static]
+    return dict(
+        static_index=np.asarray(static, np.int64),
+        static_geom_pos=np.array(data.geom_xpos[g], np.float64),
+        static_geom_mat=np.array(data.geom_xmat[g], np.float64).reshape(-1, 3, 3),
+        static_cam_pos=np.array(data.cam_xpos[cam_ids], np.float64),
+        static_cam_mat=np.array(data.cam_xmat[cam_ids], np.float64).reshape(-1, 3, 3),
     )
 
 
@@ -219,7 +268,9 @@ def _check_size(size: Any) -> tuple[int, int]:
     return h, w
 
 
-def pixel_rays(fovy_deg: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def pixel_rays(
+    fovy_deg: np.ndarray, size: tuple[int, int], dtype=np.float32
+) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame ray directions through the pixel centres.
 
     The direction of pixel (row i, column j) of camera c is ``(u[c, j], v[c, i], -1)`` in the camera
@@ -228,110 +279,112 @@ def pixel_rays(fovy_deg: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray,
     Args:
         fovy_deg: (n_cam,) vertical field of view in degrees.
         size: (H, W).
+        dtype: of the result.
 
     Returns:
-        ``u`` (n_cam, W) and ``v`` (n_cam, H), float32.
+        ``u`` (n_cam, W) and ``v`` (n_cam, H).
     """
     h, w = size
     half = np.tan(np.deg2rad(np.asarray(fovy_deg, np.float64)) / 2)[:, None]
     cols = (2 * (np.arange(w) + 0.5) / w - 1)[None, :]
     rows = (1 - 2 * (np.arange(h) + 0.5) / h)[None, :]
-    return (cols * half * (w / h)).astype(np.float32), (rows * half).astype(np.float32)
+    return (cols * half * (w / h)).astype(dtype), (rows * half).astype(dtype)
 
 
 # ---------------------------------------------------------------------------------------------
 # Ray-primitive intersections in the geom's local frame.
 # o: tuple of 3 arrays broadcastable to the ray shape (the ray origin); d: tuple of 3 arrays (the
 # direction, unnormalized); s: tuple of 3 sizes (floats or arrays broadcastable to the ray shape,
-# MuJoCo's geom_size). Return t >= 0 of the first hit along o + t d, inf where none. Like
+# MuJoCo's geom_size); xp: the array module (jax.numpy, or numpy for the static precomputation).
+# Return t >= 0 of the first hit along o + t d, inf where none. Like
 # mj_ray, an origin inside a solid hits the exit surface.
 # ---------------------------------------------------------------------------------------------
 
 
-def _first_root(a, b, c):
+def _first_root(a, b, c, xp):
     """Smallest t >= 0 with a t^2 + 2 b t + c = 0 (a > 0), inf when none."""
     disc = b * b - a * c
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    sq = xp.sqrt(xp.maximum(disc, 0.0))
     inv_a = 1.0 / a
     t1 = (-b - sq) * inv_a
     t2 = (-b + sq) * inv_a
-    t = jnp.where(t1 >= 0, t1, t2)
-    return jnp.where((disc >= 0) & (t >= 0), t, jnp.inf)
+    t = xp.where(t1 >= 0, t1, t2)
+    return xp.where((disc >= 0) & (t >= 0), t, xp.inf)
 
 
-def _hit_sphere(o, d, s):
+def _hit_sphere(o, d, s, xp=jnp):
     r = s[0]
     a = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
     b = o[0] * d[0] + o[1] * d[1] + o[2] * d[2]
     c = o[0] * o[0] + o[1] * o[1] + o[2] * o[2] - r * r
-    return _first_root(a, b, c)
+    return _first_root(a, b, c, xp)
 
 
-def _hit_ellipsoid(o, d, s):
+def _hit_ellipsoid(o, d, s, xp=jnp):
     inv = tuple(1.0 / s[i] for i in range(3))
     return _hit_sphere(
-        tuple(o[i] * inv[i] for i in range(3)), tuple(d[i] * inv[i] for i in range(3)), (1.0,)
+        tuple(o[i] * inv[i] for i in range(3)), tuple(d[i] * inv[i] for i in range(3)), (1.0,), xp
     )
 
 
-def _hit_plane(o, d, s):
+def _hit_plane(o, d, s, xp=jnp):
     # One-sided like mj_ray: only rays travelling towards -z from above; bounded by size[:2] > 0.
-    dz = jnp.where(d[2] < 0, d[2], -1.0)
+    dz = xp.where(d[2] < 0, d[2], -1.0)
     t = -o[2] / dz
     ok = (d[2] < 0) & (t >= 0)
     for k in range(2):
-        ok = ok & ((s[k] <= 0) | (jnp.abs(o[k] + t * d[k]) <= s[k]))
-    return jnp.where(ok, t, jnp.inf)
+        ok = ok & ((s[k] <= 0) | (xp.abs(o[k] + t * d[k]) <= s[k]))
+    return xp.where(ok, t, xp.inf)
 
 
-def _hit_box(o, d, s):
-    t_near, t_far = -jnp.inf, jnp.inf
+def _hit_box(o, d, s, xp=jnp):
+    t_near, t_far = -xp.inf, xp.inf
     for k in range(3):
-        dk = jnp.where(jnp.abs(d[k]) < _TINY, _TINY, d[k])
+        dk = xp.where(xp.abs(d[k]) < _TINY, _TINY, d[k])
         inv = 1.0 / dk
         t1 = (-s[k] - o[k]) * inv
         t2 = (s[k] - o[k]) * inv
-        t_near = jnp.maximum(t_near, jnp.minimum(t1, t2))
-        t_far = jnp.minimum(t_far, jnp.maximum(t1, t2))
-    t = jnp.where(t_near >= 0, t_near, t_far)
-    return jnp.where((t_near <= t_far) & (t_far >= 0), t, jnp.inf)
+        t_near = xp.maximum(t_near, xp.minimum(t1, t2))
+        t_far = xp.minimum(t_far, xp.maximum(t1, t2))
+    t = xp.where(t_near >= 0, t_near, t_far)
+    return xp.where((t_near <= t_far) & (t_far >= 0), t, xp.inf)
 
 
-def _side_roots(o, d, r, h):
+def _side_roots(o, d, r, h, xp):
     """Hits of the lateral surface of the z-axis cylinder of radius r, |z| <= h (inf when none)."""
     a = d[0] * d[0] + d[1] * d[1]
     ok_a = a > _TINY
-    inv_a = 1.0 / jnp.where(ok_a, a, 1.0)
+    inv_a = 1.0 / xp.where(ok_a, a, 1.0)
     b = o[0] * d[0] + o[1] * d[1]
     c = o[0] * o[0] + o[1] * o[1] - r * r
     disc = b * b - a * c
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    sq = xp.sqrt(xp.maximum(disc, 0.0))
     ok = (disc >= 0) & ok_a
     out = []
     for t in ((-b - sq) * inv_a, (-b + sq) * inv_a):
         z = o[2] + t * d[2]
-        out.append(jnp.where(ok & (t >= 0) & (jnp.abs(z) <= h), t, jnp.inf))
-    return jnp.minimum(out[0], out[1])
+        out.append(xp.where(ok & (t >= 0) & (xp.abs(z) <= h), t, xp.inf))
+    return xp.minimum(out[0], out[1])
 
 
-def _hit_capsule(o, d, s):
+def _hit_capsule(o, d, s, xp=jnp):
     r, h = s[0], s[1]
-    t = _side_roots(o, d, r, h)
+    t = _side_roots(o, d, r, h, xp)
     for zc in (h, -h):
-        t = jnp.minimum(t, _hit_sphere((o[0], o[1], o[2] - zc), d, (r,)))
+        t = xp.minimum(t, _hit_sphere((o[0], o[1], o[2] - zc), d, (r,), xp))
     return t
 
 
-def _hit_cylinder(o, d, s):
+def _hit_cylinder(o, d, s, xp=jnp):
     r, h = s[0], s[1]
-    t = _side_roots(o, d, r, h)
-    inv_dz = 1.0 / jnp.where(jnp.abs(d[2]) < _TINY, _TINY, d[2])
+    t = _side_roots(o, d, r, h, xp)
+    inv_dz = 1.0 / xp.where(xp.abs(d[2]) < _TINY, _TINY, d[2])
     for zc in (h, -h):
         tc = (zc - o[2]) * inv_dz
         x = o[0] + tc * d[0]
         y = o[1] + tc * d[1]
         ok = (tc >= 0) & (x * x + y * y <= r * r)
-        t = jnp.minimum(t, jnp.where(ok, tc, jnp.inf))
+        t = xp.minimum(t, xp.where(ok, tc, xp.inf))
     return t
 
 
@@ -345,7 +398,7 @@ _HIT = {
 }
 
 
-def _to_local(cam_pos, cam_mat, gpos, gmat):
+def _to_local(cam_pos, cam_mat, gpos, gmat, xp=jnp):
     """Ray origin and camera-to-geom rotation in the frames of G geoms.
 
     Args:
@@ -355,8 +408,8 @@ def _to_local(cam_pos, cam_mat, gpos, gmat):
         o (n_cam, G, 3): camera centres in geom frames; m (n_cam, G, 3, 3): camera frame to geom
         frame rotations.
     """
-    o = jnp.einsum("gji,cgj->cgi", gmat, cam_pos[:, None, :] - gpos[None])
-    m = jnp.einsum("gji,cjk->cgik", gmat, cam_mat)
+    o = xp.einsum("gji,cgj->cgi", gmat, cam_pos[:, None, :] - gpos[None])
+    m = xp.einsum("gji,cjk->cgik", gmat, cam_mat)
     return o, m
 
 
@@ -369,14 +422,15 @@ def _local_rays(o, m, u, v):
     return oo, dd
 
 
-def _type_groups(spec):
-    types = np.asarray(spec.geom_types)
-    return [(int(t), np.nonzero(types == t)[0]) for t in sorted(set(spec.geom_types))]
+def _type_groups(spec, subset):
+    """[(type code, spec indices of that type)] over the geoms in ``subset``."""
+    subset = np.asarray(subset, np.int64)
+    types = np.asarray(spec.geom_types, np.int64)[subset]
+    return [(int(t), subset[types == t]) for t in sorted(set(types.tolist()))]
 
 
-def _pass1_grouped(spec, u, v, cam_pos, cam_mat, geom_pos, geom_mat):
-    best_t, best_i = None, None
-    for gtype, idx in _type_groups(spec):
+def _pass1_grouped(spec, subset, u, v, cam_pos, cam_mat, geom_pos, geom_mat, best_t, best_i):
+    for gtype, idx in _type_groups(spec, subset):
         o_all, m_all = _to_local(cam_pos, cam_mat, geom_pos[idx], geom_mat[idx])
         # rays (n_cam, H, W, G_t): the geom axis last
         o, d = _local_rays(o_all[:, None, None], m_all[:, None, None], u[..., None], v[..., None])
@@ -384,20 +438,14 @@ def _pass1_grouped(spec, u, v, cam_pos, cam_mat, geom_pos, geom_mat):
         t = _HIT[gtype](o, d, sz)
         t_min = jnp.min(t, axis=-1)
         i_min = jnp.asarray(idx, jnp.int32)[jnp.argmin(t, axis=-1)]
-        i_min = jnp.where(jnp.isfinite(t_min), i_min, -1)
-        if best_t is None:
-            best_t, best_i = t_min, i_min
-        else:
-            closer = t_min < best_t
-            best_t = jnp.where(closer, t_min, best_t)
-            best_i = jnp.where(closer, i_min, best_i)
+        closer = t_min < best_t
+        best_t = jnp.where(closer, t_min, best_t)
+        best_i = jnp.where(closer, i_min, best_i)
     return best_t, best_i
 
 
-def _pass1_scan(spec, u, v, cam_pos, cam_mat, geom_pos, geom_mat):
-    best_t = jnp.full(jnp.broadcast_shapes(u.shape, v.shape), jnp.inf, jnp.float32)
-    best_i = jnp.full(best_t.shape, -1, jnp.int32)
-    for gtype, idx in _type_groups(spec):
+def _pass1_scan(spec, subset, u, v, cam_pos, cam_mat, geom_pos, geom_mat, best_t, best_i):
+    for gtype, idx in _type_groups(spec, subset):
         o_all, m_all = _to_local(cam_pos, cam_mat, geom_pos[idx], geom_mat[idx])
         xs = (
             jnp.moveaxis(o_all, 1, 0),
@@ -416,6 +464,53 @@ def _pass1_scan(spec, u, v, cam_pos, cam_mat, geom_pos, geom_mat):
 
         (best_t, best_i), _ = jax.lax.scan(body, (best_t, best_i), xs)
     return best_t, best_i
+
+
+_STATIC_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _static_hits(spec: RenderSpec, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest hit over the static geoms seen by fixed cameras: a per-pixel constant.
+
+    Computed in numpy (float64) at trace time with the same intersection code, and cached.
+
+    Returns:
+        t (n_cam, H, W) float32 (inf where none) and index (n_cam, H, W) int32 (-1 where none).
+    """
+    key = (
+        size,
+        spec.static_index.tobytes(),
+        spec.geom_size.tobytes(),
+        np.asarray(spec.geom_types).tobytes(),
+        spec.static_geom_pos.tobytes(),
+        spec.static_geom_mat.tobytes(),
+        spec.static_cam_pos.tobytes(),
+        spec.static_cam_mat.tobytes(),
+        spec.cam_fovy_deg.tobytes(),
+    )
+    if key in _STATIC_CACHE:
+        return _STATIC_CACHE[key]
+    h, w = size
+    n_cam = len(spec.cam_ids)
+    u, v = pixel_rays(spec.cam_fovy_deg, size, dtype=np.float64)
+    u, v = u[:, None, :], v[:, :, None]
+    best_t = np.full((n_cam, h, w), np.inf)
+    best_i = np.full((n_cam, h, w), -1, np.int32)
+    o_all, m_all = _to_local(
+        spec.static_cam_pos, spec.static_cam_mat, spec.static_geom_pos, spec.static_geom_mat, np
+    )
+    with np.errstate(all="ignore"):
+        for j, g in enumerate(spec.static_index):
+            o, d = _local_rays(o_all[:, j, None, None], m_all[:, j, None, None], u, v)
+            t = _HIT[spec.geom_types[g]](o, d, tuple(float(x) for x in spec.geom_size[g]), np)
+            closer = t < best_t
+            best_t = np.where(closer, t, best_t)
+            best_i = np.where(closer, g, best_i).astype(np.int32)
+    out = (best_t.astype(np.float32), best_i)
+    if len(_STATIC_CACHE) >= 16:
+        _STATIC_CACHE.pop(next(iter(_STATIC_CACHE)))
+    _STATIC_CACHE[key] = out
+    return out
 
 
 _PASS1 = {"scan": _pass1_scan, "grouped": _pass1_grouped}
@@ -532,7 +627,18 @@ def cast_rays(
             "ray": ray,
         }
 
-    best_t, best_i = _PASS1[method](spec, u, v, cam_pos, cam_mat, geom_pos, geom_mat)
+    n_geom = len(spec.geom_types)
+    if spec.static_index.size:
+        t0, i0 = _static_hits(spec, (h, w))
+        best_t, best_i = jnp.asarray(t0), jnp.asarray(i0)
+        dynamic = np.setdiff1d(np.arange(n_geom), spec.static_index)
+    else:
+        best_t = jnp.full((n_cam, h, w), jnp.inf, jnp.float32)
+        best_i = jnp.full((n_cam, h, w), -1, jnp.int32)
+        dynamic = np.arange(n_geom)
+    best_t, best_i = _PASS1[method](
+        spec, dynamic, u, v, cam_pos, cam_mat, geom_pos, geom_mat, best_t, best_i
+    )
 
     hit = best_i >= 0
     idx = jnp.maximum(best_i, 0)

@@ -5,6 +5,7 @@ renderer must agree on >= 98% of the pixels (ids), and on matched pixels the dis
 must agree too.
 """
 
+import dataclasses
 import importlib
 import os
 import subprocess
@@ -151,6 +152,15 @@ def test_spec_skips_hidden_and_transparent_geoms(toy):
     np.testing.assert_allclose(spec.geom_rgb[names.index("link2")], [0.1, 0.2, 0.9], atol=1e-6)
     np.testing.assert_allclose(spec.geom_rgb[names.index("hand")], [1, 0, 0], atol=1e-6)
     assert spec.cam_ids == (0, 1)
+    # The same static description from the MJX model (no static precomputation there).
+    spec_mjx = R.build_spec(mjx.put_model(m))
+    np.testing.assert_array_equal(spec_mjx.geom_ids, spec.geom_ids)
+    np.testing.assert_allclose(spec_mjx.geom_rgb, spec.geom_rgb)
+    np.testing.assert_allclose(spec_mjx.geom_size, spec.geom_size)
+    assert spec_mjx.geom_types == spec.geom_types and spec_mjx.static_index.size == 0
+    static_names = {names[j] for j in spec.static_index}
+    assert {"floor", "table", "tile", "leg"} <= static_names and "cube" not in static_names
+    assert "link1" not in static_names
     # Showing group 3 brings the hidden geom back.
     spec3 = R.build_spec(m, geomgroup=(1, 1, 1, 1, 0, 0))
     assert "hidden" in [m.geom(int(g)).name for g in spec3.geom_ids]
@@ -189,9 +199,12 @@ def test_segmentation_and_rgb_vmap_over_states(toy, toy_cast):
     assert rgb.shape == (2, len(cams), *_SIZE, 3) and rgb.dtype == np.uint8
     assert seg.shape == (2, len(cams), *_SIZE) and seg.dtype == np.int32
     np.testing.assert_array_equal(seg, out["geom_id"][:2])
-    # The other nearest-hit search gives the same ids.
+    # The other nearest-hit search, with every geom traced (no precomputed static hits), gives
+    # the same ids.
+    assert spec.static_index.size >= 3
+    spec_dyn = dataclasses.replace(spec, static_index=np.zeros(0, np.int64))
     seg_grouped = jax.jit(
-        jax.vmap(lambda d: R.render_segmentation_data(m, d, _SIZE, cams, method="grouped"))
+        jax.vmap(lambda d: R.cast_rays(spec_dyn, d, _SIZE, method="grouped")["geom_id"])
     )(batch)
     np.testing.assert_array_equal(np.asarray(seg_grouped), seg)
     # Colour is the geom colour times a light level in [ambient, 1]; background where no hit.
