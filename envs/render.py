@@ -572,6 +572,16 @@ def _poses(data: Any, spec: RenderSpec):
     return cam_pos, cam_mat, geom_pos, geom_mat
 
 
+def _matvec(mat: jax.Array, vec: jax.Array, transpose: bool = False) -> jax.Array:
+    """Per-ray ``mat @ vec`` (or ``mat.T @ vec``) for (..., 3, 3) and (..., 3), as elementwise
+    products (a batched 3 x 3 dot_general over millions of rays lowers badly on some backends)."""
+    if transpose:
+        rows = [sum(mat[..., j, i] * vec[..., j] for j in range(3)) for i in range(3)]
+    else:
+        rows = [sum(mat[..., i, j] * vec[..., j] for j in range(3)) for i in range(3)]
+    return jnp.stack(rows, axis=-1)
+
+
 def cast_rays(
     spec: RenderSpec, data: Any, size: tuple[int, int], method: str = DEFAULT_METHOD
 ) -> dict[str, jax.Array]:
@@ -606,15 +616,15 @@ def cast_rays(
     u = jnp.asarray(u_np)[:, None, :]  # (n_cam, 1, W)
     v = jnp.asarray(v_np)[:, :, None]  # (n_cam, H, 1)
     cam_pos, cam_mat, geom_pos, geom_mat = _poses(data, spec)
-    d_cam = jnp.stack(
+    # (n_cam, H, W, 3): cam_mat @ (u, v, -1), written out so it stays elementwise
+    d_world = jnp.stack(
         [
-            jnp.broadcast_to(u, (n_cam, h, w)),
-            jnp.broadcast_to(v, (n_cam, h, w)),
-            -jnp.ones((n_cam, h, w), jnp.float32),
+            cam_mat[:, None, None, k, 0] * u + cam_mat[:, None, None, k, 1] * v
+            - cam_mat[:, None, None, k, 2]
+            for k in range(3)
         ],
         axis=-1,
-    )
-    d_world = jnp.einsum("cij,chwj->chwi", cam_mat, d_cam)
+    )  # fmt: skip
     ray_len = jnp.linalg.norm(d_world, axis=-1, keepdims=True)
     ray = d_world / ray_len
     if not spec.geom_types:
@@ -646,11 +656,12 @@ def cast_rays(
     p_world = cam_pos[:, None, None, :] + t_safe[..., None] * d_world
     # Normal of the winning geom, in its local frame, then to world.
     rot = geom_mat[idx]  # (n_cam, H, W, 3, 3)
-    p_loc = jnp.einsum("chwji,chwj->chwi", rot, p_world - geom_pos[idx])
+    q = p_world - geom_pos[idx]
+    p_loc = _matvec(rot, q, transpose=True)
     types = jnp.asarray(np.asarray(spec.geom_types, np.int32).reshape(-1))[idx]
     sizes = jnp.asarray(spec.geom_size)[idx]
     n_loc = jnp.stack(_local_normal(types, sizes, tuple(p_loc[..., k] for k in range(3))), -1)
-    n_world = jnp.einsum("chwij,chwj->chwi", rot, n_loc)
+    n_world = _matvec(rot, n_loc)
     n_world = n_world / jnp.maximum(jnp.linalg.norm(n_world, axis=-1, keepdims=True), 1e-12)
     facing = jnp.sum(n_world * ray, axis=-1, keepdims=True)
     n_world = jnp.where(facing > 0, -n_world, n_world)
