@@ -37,8 +37,8 @@
                 <position kp="2000" kv="200" forcerange="-12 12"/>
             </default>
             <default class="finger">
-                <joint type="slide" range="0 0.04" armature="0.01" damping="5"/>
-                <position kp="1000" kv="30" forcerange="-100 100" ctrlrange="0 0.04"/>
+                <joint type="slide" range="0 0.04" armature="0.1" damping="5"/>
+                <position kp="300" kv="20" forcerange="-100 100" ctrlrange="0 0.04"/>
             </default>
             <!-- Finger pads: contype 4 (robot), collide with objects (conaffinity bit 4). -->
             <default class="pad">
