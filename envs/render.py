@@ -516,44 +516,50 @@ def _static_hits(spec: RenderSpec, size: tuple[int, int]) -> tuple[np.ndarray, n
 _PASS1 = {"scan": _pass1_scan, "grouped": _pass1_grouped}
 
 
-def _local_normal(gtype, size, p):
-    """Outward normal (unnormalized) at local point p (3 arrays) for per-ray type codes."""
+def _local_normal(gtype, size, p, present):
+    """Outward normal (unnormalized) in the geom frame.
+
+    Args:
+        gtype: per-ray geom type codes.
+        size: 3 per-ray arrays, the geom sizes.
+        p: 3 per-ray arrays, the hit point in the geom frame.
+        present: the type codes that occur (static; other types are not evaluated).
+
+    Returns:
+        3 per-ray arrays.
+    """
     x, y, z = p
-    sx, sy, sz = size[..., 0], size[..., 1], size[..., 2]
-    zero, one = jnp.zeros_like(x), jnp.ones_like(x)
-    # sphere / ellipsoid (sphere has sx = sy = sz = r, so p / s^2 covers both)
-    ell = (x / (sx * sx), y / (sy * sy), z / (sz * sz))
-    ell_r = (x, y, z)
-    # capsule: from the nearest point of the segment
-    zc = jnp.clip(z, -sy, sy)
-    cap = (x, y, z - zc)
-    # cylinder: side vs cap by the nearer surface
-    rho = jnp.sqrt(x * x + y * y)
-    on_cap = jnp.abs(jnp.abs(z) - sy) < jnp.abs(rho - sx)
-    cyl = (
-        jnp.where(on_cap, 0.0, x),
-        jnp.where(on_cap, 0.0, y),
-        jnp.where(on_cap, jnp.sign(z), 0.0),
-    )
-    # box: the face whose normalized coordinate is largest
-    ax, ay, az = jnp.abs(x / sx), jnp.abs(y / sy), jnp.abs(z / sz)
-    fx = (ax >= ay) & (ax >= az)
-    fy = (~fx) & (ay >= az)
-    fz = (~fx) & (~fy)
-    box = (
-        jnp.where(fx, jnp.sign(x), 0.0),
-        jnp.where(fy, jnp.sign(y), 0.0),
-        jnp.where(fz, jnp.sign(z), 0.0),
-    )
-    plane = (zero, zero, one)
-    out = []
-    for k in range(3):
-        n = jnp.where(gtype == _PLANE, plane[k], box[k])
-        n = jnp.where(gtype == _SPHERE, ell_r[k], n)
-        n = jnp.where(gtype == _ELLIPSOID, ell[k], n)
-        n = jnp.where(gtype == _CAPSULE, cap[k], n)
-        n = jnp.where(gtype == _CYLINDER, cyl[k], n)
-        out.append(n)
+    sx, sy, sz = size
+    cand = {}
+    if _PLANE in present:
+        cand[_PLANE] = (jnp.zeros_like(x), jnp.zeros_like(x), jnp.ones_like(x))
+    if _SPHERE in present:
+        cand[_SPHERE] = (x, y, z)
+    if _ELLIPSOID in present:
+        cand[_ELLIPSOID] = (x / (sx * sx), y / (sy * sy), z / (sz * sz))
+    if _CAPSULE in present:  # from the nearest point of the segment
+        cand[_CAPSULE] = (x, y, z - jnp.clip(z, -sy, sy))
+    if _CYLINDER in present:  # side or cap, whichever surface is nearer
+        on_cap = jnp.abs(jnp.abs(z) - sy) < jnp.abs(jnp.sqrt(x * x + y * y) - sx)
+        cand[_CYLINDER] = (
+            jnp.where(on_cap, 0.0, x),
+            jnp.where(on_cap, 0.0, y),
+            jnp.where(on_cap, jnp.sign(z), 0.0),
+        )
+    if _BOX in present:  # the face whose normalized coordinate is largest
+        ax, ay, az = jnp.abs(x / sx), jnp.abs(y / sy), jnp.abs(z / sz)
+        fx = (ax >= ay) & (ax >= az)
+        fy = (~fx) & (ay >= az)
+        fz = (~fx) & (~fy)
+        cand[_BOX] = (
+            jnp.where(fx, jnp.sign(x), 0.0),
+            jnp.where(fy, jnp.sign(y), 0.0),
+            jnp.where(fz, jnp.sign(z), 0.0),
+        )
+    types = sorted(cand)
+    out = list(cand[types[0]])
+    for t in types[1:]:
+        out = [jnp.where(gtype == t, cand[t][k], out[k]) for k in range(3)]
     return out
 
 
@@ -572,14 +578,63 @@ def _poses(data: Any, spec: RenderSpec):
     return cam_pos, cam_mat, geom_pos, geom_mat
 
 
-def _matvec(mat: jax.Array, vec: jax.Array, transpose: bool = False) -> jax.Array:
-    """Per-ray ``mat @ vec`` (or ``mat.T @ vec``) for (..., 3, 3) and (..., 3), as elementwise
-    products (a batched 3 x 3 dot_general over millions of rays lowers badly on some backends)."""
-    if transpose:
-        rows = [sum(mat[..., j, i] * vec[..., j] for j in range(3)) for i in range(3)]
+def _cast(spec: RenderSpec, data: Any, size: tuple[int, int], method: str) -> dict[str, Any]:
+    """Nearest hits and surface normals, with per-ray 3-vectors kept as 3 separate arrays (so XLA
+    fuses the whole per-ray computation instead of materializing stacked vectors)."""
+    h, w = _check_size(size)
+    if method not in _PASS1:
+        close = difflib.get_close_matches(str(method), list(_PASS1), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"unknown method {method!r}; valid: {list(_PASS1)}{hint}")
+    n_cam = len(spec.cam_ids)
+    u_np, v_np = pixel_rays(spec.cam_fovy_deg, (h, w))
+    u = jnp.asarray(u_np)[:, None, :]  # (n_cam, 1, W)
+    v = jnp.asarray(v_np)[:, :, None]  # (n_cam, H, 1)
+    cam_pos, cam_mat, geom_pos, geom_mat = _poses(data, spec)
+    shape = (n_cam, h, w)
+    # world ray direction cam_mat @ (u, v, -1), unnormalized, and its unit version
+    c = cam_mat[:, None, None]
+    d = [c[..., k, 0] * u + c[..., k, 1] * v - c[..., k, 2] for k in range(3)]
+    ray_len = jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    ray = [jnp.broadcast_to(d[k] / ray_len, shape) for k in range(3)]
+    if not spec.geom_types:
+        zero = jnp.zeros(shape, jnp.float32)
+        return dict(
+            t=jnp.full(shape, jnp.inf, jnp.float32),
+            index=jnp.full(shape, -1, jnp.int32),
+            ray_len=ray_len,
+            ray=ray,
+            normal=[zero, zero, zero],
+        )
+
+    n_geom = len(spec.geom_types)
+    if spec.static_index.size:
+        t0, i0 = _static_hits(spec, (h, w))
+        best_t, best_i = jnp.asarray(t0), jnp.asarray(i0)
+        dynamic = np.setdiff1d(np.arange(n_geom), spec.static_index)
     else:
-        rows = [sum(mat[..., i, j] * vec[..., j] for j in range(3)) for i in range(3)]
-    return jnp.stack(rows, axis=-1)
+        best_t = jnp.full(shape, jnp.inf, jnp.float32)
+        best_i = jnp.full(shape, -1, jnp.int32)
+        dynamic = np.arange(n_geom)
+    best_t, best_i = _PASS1[method](
+        spec, dynamic, u, v, cam_pos, cam_mat, geom_pos, geom_mat, best_t, best_i
+    )
+
+    # Normal of the winning geom: hit point into its frame, local normal, back to world.
+    hit = best_i >= 0
+    idx = jnp.maximum(best_i, 0)
+    t_safe = jnp.where(hit, best_t, 0.0)
+    q = [cam_pos[:, k, None, None] + t_safe * d[k] - geom_pos[:, k][idx] for k in range(3)]
+    rot = [[geom_mat[:, i, j][idx] for j in range(3)] for i in range(3)]
+    p_loc = [sum(rot[j][i] * q[j] for j in range(3)) for i in range(3)]
+    types = jnp.asarray(np.asarray(spec.geom_types, np.int32))[idx]
+    sizes = [jnp.asarray(spec.geom_size[:, k])[idx] for k in range(3)]
+    n_loc = _local_normal(types, sizes, p_loc, set(spec.geom_types))
+    n = [sum(rot[i][j] * n_loc[j] for j in range(3)) for i in range(3)]
+    inv_len = 1.0 / jnp.maximum(jnp.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), 1e-12)
+    facing = n[0] * ray[0] + n[1] * ray[1] + n[2] * ray[2]
+    sign = jnp.where(hit, jnp.where(facing > 0, -inv_len, inv_len), 0.0)
+    return dict(t=best_t, index=best_i, ray_len=ray_len, ray=ray, normal=[nk * sign for nk in n])
 
 
 def cast_rays(
@@ -606,78 +661,44 @@ def cast_rays(
         where none); ``"normal"`` (n_cam, H, W, 3) float32 unit world normal facing the camera
         (zero where none); ``"ray"`` (n_cam, H, W, 3) float32 unit world ray direction.
     """
-    h, w = _check_size(size)
-    if method not in _PASS1:
-        close = difflib.get_close_matches(str(method), list(_PASS1), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"unknown method {method!r}; valid: {list(_PASS1)}{hint}")
-    n_cam = len(spec.cam_ids)
-    u_np, v_np = pixel_rays(spec.cam_fovy_deg, (h, w))
-    u = jnp.asarray(u_np)[:, None, :]  # (n_cam, 1, W)
-    v = jnp.asarray(v_np)[:, :, None]  # (n_cam, H, 1)
-    cam_pos, cam_mat, geom_pos, geom_mat = _poses(data, spec)
-    # (n_cam, H, W, 3): cam_mat @ (u, v, -1), written out so it stays elementwise
-    d_world = jnp.stack(
-        [
-            cam_mat[:, None, None, k, 0] * u + cam_mat[:, None, None, k, 1] * v
-            - cam_mat[:, None, None, k, 2]
-            for k in range(3)
-        ],
-        axis=-1,
-    )  # fmt: skip
-    ray_len = jnp.linalg.norm(d_world, axis=-1, keepdims=True)
-    ray = d_world / ray_len
-    if not spec.geom_types:
-        miss = jnp.full((n_cam, h, w), -1, jnp.int32)
-        return {
-            "dist": jnp.full((n_cam, h, w), jnp.inf, jnp.float32),
-            "index": miss,
-            "geom_id": miss,
-            "normal": jnp.zeros((n_cam, h, w, 3), jnp.float32),
-            "ray": ray,
-        }
-
-    n_geom = len(spec.geom_types)
-    if spec.static_index.size:
-        t0, i0 = _static_hits(spec, (h, w))
-        best_t, best_i = jnp.asarray(t0), jnp.asarray(i0)
-        dynamic = np.setdiff1d(np.arange(n_geom), spec.static_index)
+    c = _cast(spec, data, size, method)
+    index = c["index"]
+    hit = index >= 0
+    if spec.geom_ids.size:
+        ids = jnp.where(hit, jnp.asarray(spec.geom_ids)[jnp.maximum(index, 0)], -1)
     else:
-        best_t = jnp.full((n_cam, h, w), jnp.inf, jnp.float32)
-        best_i = jnp.full((n_cam, h, w), -1, jnp.int32)
-        dynamic = np.arange(n_geom)
-    best_t, best_i = _PASS1[method](
-        spec, dynamic, u, v, cam_pos, cam_mat, geom_pos, geom_mat, best_t, best_i
-    )
-
-    hit = best_i >= 0
-    idx = jnp.maximum(best_i, 0)
-    t_safe = jnp.where(hit, best_t, 0.0)
-    p_world = cam_pos[:, None, None, :] + t_safe[..., None] * d_world
-    # Normal of the winning geom, in its local frame, then to world.
-    rot = geom_mat[idx]  # (n_cam, H, W, 3, 3)
-    q = p_world - geom_pos[idx]
-    p_loc = _matvec(rot, q, transpose=True)
-    types = jnp.asarray(np.asarray(spec.geom_types, np.int32).reshape(-1))[idx]
-    sizes = jnp.asarray(spec.geom_size)[idx]
-    n_loc = jnp.stack(_local_normal(types, sizes, tuple(p_loc[..., k] for k in range(3))), -1)
-    n_world = _matvec(rot, n_loc)
-    n_world = n_world / jnp.maximum(jnp.linalg.norm(n_world, axis=-1, keepdims=True), 1e-12)
-    facing = jnp.sum(n_world * ray, axis=-1, keepdims=True)
-    n_world = jnp.where(facing > 0, -n_world, n_world)
-    n_world = jnp.where(hit[..., None], n_world, 0.0)
-    ids = jnp.asarray(spec.geom_ids)[idx]
+        ids = index
     return {
-        "dist": jnp.where(hit, best_t * ray_len[..., 0], jnp.inf),
-        "index": best_i,
-        "geom_id": jnp.where(hit, ids, -1).astype(jnp.int32),
-        "normal": n_world,
-        "ray": ray,
+        "dist": jnp.where(hit, c["t"] * c["ray_len"], jnp.inf),
+        "index": index,
+        "geom_id": ids.astype(jnp.int32),
+        "normal": jnp.stack(c["normal"], axis=-1),
+        "ray": jnp.stack(c["ray"], axis=-1),
     }
+
+
+def _shade(spec: RenderSpec, index, normal, ray) -> jax.Array:
+    """uint8 RGB from per-ray index and 3-tuples of unit normal and ray components."""
+    hit = index >= 0
+    light = np.asarray(OVERHEAD_DIR, np.float64)
+    light = light / np.linalg.norm(light)
+    head = jnp.abs(sum(normal[k] * ray[k] for k in range(3)))
+    over = jnp.maximum(sum(normal[k] * float(light[k]) for k in range(3)), 0.0)
+    level = AMBIENT + HEADLIGHT * head + OVERHEAD * over
+    idx = jnp.maximum(index, 0)
+    out = []
+    for k in range(3):
+        col = jnp.asarray(spec.geom_rgb[:, k])[idx] if spec.geom_ids.size else 0.0
+        val = jnp.where(hit, col * level, BACKGROUND_RGB[k])
+        out.append(jnp.round(jnp.clip(val, 0.0, 1.0) * 255.0).astype(jnp.uint8))
+    return jnp.stack(out, axis=-1)
 
 
 def shade(spec: RenderSpec, rays: dict[str, jax.Array]) -> jax.Array:
     """Shades cast rays into an image.
+
+    Colour = geom rgb x (AMBIENT + HEADLIGHT |n . ray| + OVERHEAD max(0, n . light)); the
+    background colour where a ray hits nothing.
 
     Args:
         spec: from :func:`build_spec`.
@@ -686,19 +707,8 @@ def shade(spec: RenderSpec, rays: dict[str, jax.Array]) -> jax.Array:
     Returns:
         (n_cam, H, W, 3) uint8 RGB.
     """
-    index, n, ray = rays["index"], rays["normal"], rays["ray"]
-    hit = index >= 0
-    if spec.geom_ids.size:
-        rgb = jnp.asarray(spec.geom_rgb)[jnp.maximum(index, 0)]
-    else:
-        rgb = jnp.zeros(index.shape + (3,), jnp.float32)
-    head = jnp.abs(jnp.sum(n * ray, axis=-1))
-    light = np.asarray(OVERHEAD_DIR, np.float32)
-    light = light / np.linalg.norm(light)
-    over = jnp.maximum(jnp.sum(n * jnp.asarray(light), axis=-1), 0.0)
-    level = AMBIENT + HEADLIGHT * head + OVERHEAD * over
-    color = jnp.where(hit[..., None], rgb * level[..., None], jnp.asarray(BACKGROUND_RGB))
-    return jnp.round(jnp.clip(color, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+    n, r = rays["normal"], rays["ray"]
+    return _shade(spec, rays["index"], [n[..., k] for k in range(3)], [r[..., k] for k in range(3)])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -728,7 +738,8 @@ def render_data(
         (n_cam, H, W, 3) uint8 RGB.
     """
     spec = build_spec(model, cameras, geomgroup)
-    return shade(spec, cast_rays(spec, data, _check_size(size), method))
+    c = _cast(spec, data, size, method)
+    return _shade(spec, c["index"], c["normal"], c["ray"])
 
 
 def render_segmentation_data(
