@@ -24,7 +24,18 @@ Cost: ``n_cam * H * W * n_geoms`` ray-primitive tests per state, all elementwise
 kernel over all rays and memory stays ``O(n_cam * H * W)`` per state (``method="grouped"``
 vectorizes the geoms of a type instead). Ray directions are formed elementwise from the per-pixel
 camera-frame direction and a per-(camera, geom) rotation, never as a matmul over pixels. The
-normal of the winning geom is computed once per ray afterwards.
+normal of the winning geom is computed once per ray afterwards. When the model is a
+``mujoco.MjModel`` and every camera is fixed to the world, the nearest hit over the geoms welded
+to the world (floor, table, boxes, microphone arrays: 18 of the S2A2 scene's 38) is precomputed per
+pixel in numpy at trace time, so only the moving geoms (arm, hand, objects) are traced; this
+assumes those static geoms are not moved through the model at run time (pass an ``mjx.Model`` to
+trace every geom).
+
+Deliberate simplifications (this is a policy-input renderer, not MuJoCo's OpenGL one): one ray per
+pixel (no anti-aliasing), no textures, specular, shadows or MuJoCo ``<light>``s (a fixed headlight
+plus one overhead directional light), no near-plane clipping, meshes/heightfields unsupported.
+Checked against ``mujoco.mj_multiRay`` and MuJoCo's OpenGL segmentation in
+``tests/envs/test_render.py``.
 """
 
 from __future__ import annotations

@@ -161,6 +161,15 @@ def test_spec_skips_hidden_and_transparent_geoms(toy):
     static_names = {names[j] for j in spec.static_index}
     assert {"floor", "table", "tile", "leg"} <= static_names and "cube" not in static_names
     assert "link1" not in static_names
+    # A mocap body moves without joints; a tracking camera moves: neither counts as static.
+    xml = """<mujoco><worldbody><geom name="ground" type="plane" size="1 1 .1"/>
+      <body name="m" mocap="true"><geom name="mocap_box" type="box" size=".1 .1 .1"/></body>
+      <camera name="front" pos="0 0 2"/><camera name="side" pos="1 0 2" mode="trackcom"/>
+      </worldbody></mujoco>"""
+    m2 = mujoco.MjModel.from_xml_string(xml)
+    spec2 = R.build_spec(m2, cameras=("front",))
+    assert [m2.geom(int(spec2.geom_ids[j])).name for j in spec2.static_index] == ["ground"]
+    assert R.build_spec(m2).static_index.size == 0
     # Showing group 3 brings the hidden geom back.
     spec3 = R.build_spec(m, geomgroup=(1, 1, 1, 1, 0, 0))
     assert "hidden" in [m.geom(int(g)).name for g in spec3.geom_ids]
