@@ -10,6 +10,10 @@ pyroomacoustics 0.10.1 doing the same update for one environment: build the Shoe
 source (carrying the block) and the 32 microphones, ``simulate()`` (ISM + RIRs + convolution; the
 full convolution output is the block plus its tail). HPF off, as in the oracle tests.
 
+Two ratios per batch, because a shared machine is noisy: ``x pra`` compares the JAX median with
+the reference timed in its own loop just before; ``alt:`` columns time the two alternately (one
+JAX batch, a 50 ms pause, one pyroomacoustics update, repeated) so that load changes hit both.
+
 Usage::
 
     python benchmarks/audio_render.py                         # quick CPU defaults
@@ -54,8 +58,9 @@ def make_batch(room, mic_pos, batch: int, seed: int = 0):
     return states, jnp.asarray(src), jnp.ones((batch,), bool), blocks, state_bytes(one)
 
 
-def time_jax(room, mic_pos, batch: int, n_repeat: int):
-    states, src, active, blocks, per_env = make_batch(room, mic_pos, batch)
+def make_jax_update(room, mic_pos, batch: int):
+    """A no-argument function doing one batched update (the state is carried and donated)."""
+    states, src, active, blocks, _ = make_batch(room, mic_pos, batch)
     step = jax.jit(
         jax.vmap(functools.partial(R._render_block_core, room)),  # validated once, below
         donate_argnums=0,
@@ -67,33 +72,44 @@ def time_jax(room, mic_pos, batch: int, n_repeat: int):
         holder["s"], out = step(holder["s"], src, active, blocks)
         return out
 
-    t = time_fn(update, n_repeat=n_repeat, n_warmup=1)
-    return t, per_env
+    return update
 
 
-def time_pra(mic_pos, n_repeat: int, seed: int = 0):
+def make_pra_update(mic_pos, seed: int = 0):
+    """A no-argument function doing the same update for one environment with pyroomacoustics."""
     import pyroomacoustics as pra
 
     pra.constants.set("rir_hpf_enable", False)
     pra.constants.set("num_threads", 1)
     rng = np.random.default_rng(seed)
-    block = sources.sound_a(seed)[:HOP].astype(np.float64)
+    block = sources.sound_a(seed)[8000 : 8000 + HOP].astype(np.float64)
+    mics = np.asarray(mic_pos, np.float64).T
 
     def update():
         src = rng.uniform([4.6, 4.6, 0.76], [5.4, 5.4, 1.3])
         r = pra.ShoeBox([10.0, 10.0, 3.0], fs=16000, materials=pra.Material(0.3), max_order=3)
         r.add_source(src, signal=block)
-        r.add_microphone_array(np.asarray(mic_pos, np.float64).T)
+        r.add_microphone_array(mics)
         r.simulate()
         return r.mic_array.signals
 
     update()
-    times = []
-    for _ in range(n_repeat):
+    return update
+
+
+def interleaved(jax_update, pra_update, rounds: int):
+    """Median seconds of one JAX update and of one pyroomacoustics update, timed alternately so
+    that a shared, noisy machine slows both alike."""
+    jt, pt = [], []
+    for _ in range(rounds):
         t = time.perf_counter()
-        update()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+        jax.block_until_ready(jax_update())
+        jt.append(time.perf_counter() - t)
+        time.sleep(0.05)  # let XLA's worker threads stop spinning before timing the reference
+        t = time.perf_counter()
+        pra_update()
+        pt.append(time.perf_counter() - t)
+    return float(np.median(jt)), float(np.median(pt))
 
 
 def main(argv=None):
@@ -106,36 +122,73 @@ def main(argv=None):
     )
     p.add_argument("--n-repeat", type=int, default=20 if on_gpu else 5, help="timed JAX runs")
     p.add_argument("--pra-repeat", type=int, default=20, help="timed pyroomacoustics updates")
+    p.add_argument(
+        "--rounds", type=int, default=20 if on_gpu else 8, help="interleaved JAX/pra rounds"
+    )
     p.add_argument("--name", default="audio_render", help="results/<name>.json")
     args = p.parse_args(argv)
     batches = parse_batches(args.batches)
 
     room = R.ShoeBox((10.0, 10.0, 3.0), absorption=0.3, max_order=3, fs=16000)
     mic_pos = sim_layout().mic_pos  # (32, 3)
+    pra_update = make_pra_update(mic_pos)
     rows, results, pra_times = [], [], []
     for b in batches:
-        # The reference is re-timed next to every batch, so a noisy shared machine affects both.
-        pra_s = time_pra(mic_pos, args.pra_repeat)
-        pra_times.append(pra_s)
-        t, _ = time_jax(room, mic_pos, b, args.n_repeat)
-        ups, pra_ups = b / t["median_s"], 1.0 / pra_s
-        rows.append([b, t["median_s"] * 1e3, t["compile_s"], ups, pra_s * 1e3, ups / pra_ups])
+        pra_sep = time_fn(pra_update, n_repeat=args.pra_repeat, n_warmup=1, sync=False)
+        jax_update = make_jax_update(room, mic_pos, b)
+        t = time_fn(jax_update, n_repeat=args.n_repeat, n_warmup=1)
+        jax_s, pra_s = interleaved(jax_update, pra_update, args.rounds)
+        pra_times.append(pra_sep["median_s"])
+        ups = b / t["median_s"]
+        ratio_sep = ups * pra_sep["median_s"]
+        ratio_int = b / jax_s * pra_s
+        rows.append(
+            [
+                b,
+                t["median_s"] * 1e3,
+                t["compile_s"],
+                ups,
+                pra_sep["median_s"] * 1e3,
+                ratio_sep,
+                jax_s * 1e3,
+                pra_s * 1e3,
+                ratio_int,
+            ]
+        )
         results.append(
             {
                 "batch": b,
                 **t,
                 "env_updates_per_s": ups,
-                "pra_median_s_per_update": pra_s,
-                "ratio_vs_pra": ups / pra_ups,
+                "pra_median_s_per_update": pra_sep["median_s"],
+                "ratio_vs_pra": ratio_sep,
+                "interleaved": {
+                    "jax_median_s": jax_s,
+                    "pra_median_s_per_update": pra_s,
+                    "ratio_vs_pra": ratio_int,
+                },
             }
         )
-        print(f"batch {b}: {ups:,.0f} env-updates/s ({ups / pra_ups:.2f}x pyroomacoustics)")
+        print(
+            f"batch {b}: {ups:,.0f} env-updates/s ({ratio_sep:.2f}x pyroomacoustics timed just "
+            f"before; {ratio_int:.2f}x timed alternately)"
+        )
     pra_s = float(np.median(pra_times))
     pra_ups = 1.0 / pra_s
     print_table(
         "audio_render: one 0.1 s block, 32 mics, order 3 (pyroomacoustics "
         f"median {pra_ups:,.1f} updates/s on one core)",
-        ["batch", "median ms", "compile s", "env-updates/s", "pra ms/update", "x pra"],
+        [
+            "batch",
+            "median ms",
+            "compile s",
+            "env-updates/s",
+            "pra ms",
+            "x pra",
+            "alt: ms",
+            "alt: pra ms",
+            "alt: x pra",
+        ],
         rows,
     )
     write_json(
