@@ -57,6 +57,8 @@ class AudioConfig:
     music_freq_hz: tuple[float, float] = (1000.0, 6000.0)
     """MUSIC band [f0, f1) in Hz (our choice: below the 6.4 kHz spatial-aliasing limit of the
     2.7 cm neighbour spacing; localized better than pyroomacoustics' default 500-4000 Hz)."""
+    music_bin_step: int = 1
+    """Use every k-th bin of the MUSIC band (1: all; larger values trade accuracy for speed)."""
     frequency_normalization: bool = False
     """Divide each bin's pseudo-spectrum by its maximum (robot: the per-frequency normalization)."""
     doa_normalization: str = "log_sum"
@@ -145,10 +147,12 @@ class AudioConfig:
         f0, f1 = self.music_freq_hz
         if not 0 <= f0 < f1 <= self.fs_hz / 2:
             raise ValueError(f"music_freq_hz must satisfy 0 <= f0 < f1 <= fs/2, got {(f0, f1)}")
-        if len(self.music_bins()) == 0:
+        if self.music_bin_step >= 1 and len(self.music_bins()) == 0:
             raise ValueError(f"music_freq_hz={self.music_freq_hz} selects no frequency bin")
         if not 0 < self.spec_fmax_hz <= self.fs_hz / 2:
             raise ValueError(f"spec_fmax_hz must be in (0, fs/2], got {self.spec_fmax_hz}")
+        if self.music_bin_step < 1:
+            raise ValueError(f"music_bin_step must be >= 1, got {self.music_bin_step}")
         if self.num_src < 1:
             raise ValueError(f"num_src must be >= 1, got {self.num_src}")
         if self.n_azimuths < 8:
@@ -211,7 +215,8 @@ class AudioConfig:
 
     def music_bins(self) -> np.ndarray:
         """The MUSIC frequency bins."""
-        return music.freq_bins_from_range(self.music_freq_hz, self.fs_hz, self.nfft)
+        bins = music.freq_bins_from_range(self.music_freq_hz, self.fs_hz, self.nfft)
+        return bins[:: self.music_bin_step]
 
 
 class FrontEnd:
@@ -241,7 +246,7 @@ class FrontEnd:
         self._azimuths = music.default_azimuths(cfg.n_azimuths)
         self._steer = music.pair_steering(
             mic_xy, cfg.fs_hz, cfg.nfft, self._bins, self._azimuths, cfg.c_mps
-        )  # (N, F, 2P, n_az)
+        )  # (N, F, n_az, 2P)
         center = cfg.map_center_xy
         if center is None:
             center = tuple(float(v) for v in centers.mean(axis=0))

@@ -49,7 +49,9 @@ def pair_steering(mic_xy, fs: float, nfft: int, freq_bins, azimuths, c: float = 
         c: speed of sound in m/s.
 
     Returns:
-        (..., n_freq, 2 * n_pairs, n_az) float32: ``[cos(w dtau); -sin(w dtau)]`` for pairs m < n.
+        (..., n_freq, n_az, 2 * n_pairs) float32: ``[cos(w dtau), -sin(w dtau)]`` for pairs m < n
+        (azimuth before pairs: the layout the batched matmul wants, so no transpose of this
+        constant is left for XLA to fold).
     """
     mic_xy = np.asarray(mic_xy, np.float64)
     rel = mic_xy - mic_xy.mean(axis=-2, keepdims=True)
@@ -59,8 +61,10 @@ def pair_steering(mic_xy, fs: float, nfft: int, freq_bins, azimuths, c: float = 
     m_i, n_i = np.triu_indices(mic_xy.shape[-2], k=1)
     dtau = tau[..., n_i, :] - tau[..., m_i, :]  # (..., P, n_az)
     omega = 2 * np.pi * fs * np.asarray(freq_bins, np.float64) / nfft  # (F,)
-    ph = omega[:, None, None] * dtau[..., None, :, :]  # (..., F, P, n_az)
-    return np.concatenate([np.cos(ph), -np.sin(ph)], axis=-2).astype(np.float32)
+    ph = omega[:, None, None] * np.swapaxes(dtau, -1, -2)[..., None, :, :]  # (..., F, n_az, P)
+    return np.ascontiguousarray(
+        np.concatenate([np.cos(ph), -np.sin(ph)], axis=-1).astype(np.float32)
+    )
 
 
 def noise_projector_features(X, freq_bins, num_src: int):
@@ -77,9 +81,13 @@ def noise_projector_features(X, freq_bins, num_src: int):
     """
     X = jnp.asarray(X)
     m = X.shape[-3]
-    Xf = jnp.take(X, jnp.asarray(np.asarray(freq_bins)), axis=-2).astype(jnp.complex64)
-    Xf = jnp.moveaxis(Xf, -3, -2)  # (..., F, M, T)
-    R = jnp.einsum("...mt,...nt->...mn", Xf, jnp.conj(Xf), precision="highest") / X.shape[-1]
+    bins = np.asarray(freq_bins, np.int64).reshape(-1)
+    if bins.size > 1 and np.all(np.diff(bins) == 1):  # a band: a slice, not a gather
+        Xf = X[..., int(bins[0]) : int(bins[-1]) + 1, :]
+    else:
+        Xf = jnp.take(X, jnp.asarray(bins), axis=-2)
+    Xf = Xf.astype(jnp.complex64)  # (..., M, F, T)
+    R = jnp.einsum("...mft,...nft->...fmn", Xf, jnp.conj(Xf), precision="highest") / X.shape[-1]
     _, v = jnp.linalg.eigh(R)  # ascending
     en = v[..., : m - num_src]
     Q = jnp.einsum("...mk,...nk->...mn", en, jnp.conj(en), precision="highest")
@@ -95,15 +103,15 @@ def spectrum_from_features(trace, feats, steer, frequency_normalization: bool = 
     Args:
         trace: (..., F) traces of the noise projectors.
         feats: (..., F, 2P) pair features.
-        steer: (F, 2P, n_az) steering table (broadcast against the leading axes of ``feats`` minus
-            one, e.g. (n_arrays, F, 2P, n_az) for feats (..., n_arrays, F, 2P)).
+        steer: (F, n_az, 2P) steering table (broadcast against the leading axes of ``feats`` minus
+            one, e.g. (n_arrays, F, n_az, 2P) for feats (..., n_arrays, F, 2P)).
         frequency_normalization: divide each bin by its maximum over azimuth before averaging.
 
     Returns:
         (..., n_az) float32 MUSIC pseudo-spectrum (mean over bins).
     """
     denom = trace[..., None] + 2.0 * jnp.einsum(
-        "...fk,...fkp->...fp", feats, jnp.asarray(steer), precision="highest"
+        "...fk,...fpk->...fp", feats, jnp.asarray(steer), precision="highest"
     )
     p = 1.0 / jnp.maximum(jnp.abs(denom), 1e-20)
     if frequency_normalization:
@@ -135,7 +143,8 @@ def music_spectrum(
         num_src: number of sources (signal-subspace dimension), 1 <= num_src < n_mics.
         freq_bins: (n_freq,) integer frequency bins (out-of-range bins are dropped, as in
             pyroomacoustics).
-        azimuths: (n_az,) azimuths in radians (pyroomacoustics sorts them; pass them sorted).
+        azimuths: (n_az,) azimuths in radians; sorted here, as pyroomacoustics' grid does, so the
+            output is ordered by ascending azimuth.
         c: speed of sound in m/s.
         frequency_normalization: as ``pra.doa.MUSIC(frequency_normalization=...)``.
 
@@ -163,6 +172,6 @@ def music_spectrum(
     bins = bins[(bins >= 0) & (bins < nfft // 2 + 1)]
     if bins.size == 0:
         raise ValueError("freq_bins selects no valid bin")
-    steer = pair_steering(mic_xy, fs, nfft, bins, azimuths, c)
+    steer = pair_steering(mic_xy, fs, nfft, bins, np.sort(np.asarray(azimuths).reshape(-1)), c)
     trace, feats = noise_projector_features(X, bins, int(num_src))
     return spectrum_from_features(trace, feats, steer, frequency_normalization)

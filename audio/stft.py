@@ -61,13 +61,12 @@ def frames(x, nfft: int = DEFAULT_NFFT, hop: int = DEFAULT_HOP):
     x = jnp.asarray(x)
     n = x.shape[-1]
     t = n_frames(n, hop)
-    r = nfft // hop
     front = nfft - hop
-    total = (t + r - 1) * hop
+    total = (t - 1) * hop + nfft
     pad = [(0, 0)] * (x.ndim - 1) + [(front, total - front - n)]
-    blocks = jnp.pad(x, pad).reshape(*x.shape[:-1], t + r - 1, hop)
-    # Frame k is the concatenation of blocks k .. k + r - 1 (a reshape, no gather).
-    return jnp.concatenate([blocks[..., j : j + t, :] for j in range(r)], axis=-1)
+    # One gather with a constant index table (faster on CPU than concatenating shifted slices).
+    idx = np.arange(t)[:, None] * hop + np.arange(nfft)[None, :]
+    return jnp.pad(x, pad)[..., idx]
 
 
 def stft(x, nfft: int = DEFAULT_NFFT, hop: int = DEFAULT_HOP, window="hann"):

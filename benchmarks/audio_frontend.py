@@ -316,10 +316,7 @@ def bench_accuracy(args, cfg, geom):
     rng = np.random.default_rng(args.seed)
     n = args.n_positions
     fe = frontend.FrontEnd(cfg, geom)
-    run = jax.jit(lambda w: fe.update(fe_init(w.shape[0]), w)[1])
-
-    def fe_init(b):
-        return fe.init(b)
+    run = jax.jit(lambda w: fe.update(fe.init(w.shape[0]), w)[1])
 
     conds = {"clean": [], "snr20": [], "snr10": [], "interferer": []}
     pos, labels = [], []
@@ -345,38 +342,51 @@ def bench_accuracy(args, cfg, geom):
     pos, labels = np.array(pos), np.array(labels)
     rows, res = [], {}
     n_train = max(2, n // 4)
+    train = np.arange(n) < n_train
     for name, wins in conds.items():
         f = jax.tree.map(np.asarray, run(np.stack(wins)))
         err = np.linalg.norm(f["peak_xy"] - pos, axis=-1)
-        spec = f["spectrogram"].reshape(n, -1)
         mic = np.asarray(stft_lib.stft(np.stack(wins)[:, 0]))
-        single = np.asarray(
-            spotforming.resize(
-                spotforming.log_spectrogram(mic, cfg.spec_bins, cfg.spec_normalization),
-                cfg.spec_height,
-                cfg.spec_width,
-            )
-        ).reshape(n, -1)
-        acc = {
-            k: _nearest_centroid(v, labels, n_train) for k, v in (("spot", spec), ("mic", single))
+        feats = {
+            "spot": f["spectrogram"].reshape(n, -1),
+            "mic": np.asarray(
+                spotforming.resize(
+                    spotforming.log_spectrogram(mic, cfg.spec_bins, cfg.spec_normalization),
+                    cfg.spec_height,
+                    cfg.spec_width,
+                )
+            ).reshape(n, -1),
         }
+        # Centroids from this condition's first positions; accuracy on the held-out ones.
+        cents = {
+            k: np.stack([v[train & (labels == c)].mean(0) for c in (0, 1)])
+            for k, v in feats.items()
+        }
+        acc = {k: _nearest_centroid(v[~train], labels[~train], cents[k]) for k, v in feats.items()}
         res[name] = {
             "median_err_m": float(np.median(err)),
             "p95_err_m": float(np.percentile(err, 95)),
+            "frac_within_2cm": float(np.mean(err < 0.02)),
             "id_acc_spotforming": acc["spot"],
             "id_acc_single_mic": acc["mic"],
         }
         rows.append(
-            [name, 100 * np.median(err), 100 * np.percentile(err, 95), acc["spot"], acc["mic"]]
+            [
+                name,
+                100 * np.median(err),
+                100 * np.percentile(err, 95),
+                float(np.mean(err < 0.02)),
+                acc["spot"],
+                acc["mic"],
+            ]
         )
     return res, rows
 
 
-def _nearest_centroid(x, y, n_train):
-    train = np.arange(len(y)) < n_train
-    cents = np.stack([x[train & (y == k)].mean(0) for k in (0, 1)])
-    d = ((x[~train, None, :] - cents[None]) ** 2).sum(-1)
-    return float(np.mean(np.argmin(d, 1) == y[~train]))
+def _nearest_centroid(x, y, cents):
+    """Accuracy of assigning each row of ``x`` to the closest of the class ``cents``."""
+    d = ((x[:, None, :] - cents[None]) ** 2).sum(-1)
+    return float(np.mean(np.argmin(d, 1) == y))
 
 
 # ----------------------------------------------------------------------------- main
@@ -389,6 +399,8 @@ def main(argv=None):
     ap.add_argument("--accuracy", action="store_true", help="also run the accuracy table")
     ap.add_argument("--n-positions", type=int, default=50, help="positions for --accuracy")
     ap.add_argument("--no-real", action="store_true", help="skip the one-core robot preset run")
+    ap.add_argument("--no-speed", action="store_true", help="skip the speed table")
+    ap.add_argument("--music-bin-step", type=int, default=1, help="AudioConfig.music_bin_step")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="audio_frontend", help="results JSON name")
     ap.add_argument("--_real-child", action="store_true", help=argparse.SUPPRESS)
@@ -406,7 +418,13 @@ def main(argv=None):
     on_gpu = jax.default_backend() != "cpu"
     default = "1,64,256,1024,4096" if on_gpu else "1,8,64"
     args.batches = parse_batches(args.batches or default)
-    cfg = dataclasses.replace(frontend.AudioConfig.preset("sim"), batch_chunk=args.chunk)
+    if on_gpu and args.chunk == 0:
+        args.chunk = 1024  # bounds the STFT/MUSIC intermediates of large batches
+    cfg = dataclasses.replace(
+        frontend.AudioConfig.preset("sim"),
+        batch_chunk=args.chunk,
+        music_bin_step=args.music_bin_step,
+    )
     geom = arrays.sim_layout()
     rng = np.random.default_rng(args.seed)
     windows = np.stack(
@@ -420,13 +438,14 @@ def main(argv=None):
         ]
     )
     payload = {"config": dataclasses.asdict(cfg)}
-    speed, ref_s, rows = bench_speed(args, cfg, geom, windows)
-    payload.update(speed=speed, reference_s_per_update=ref_s)
-    print_table(
-        f"audio front-end (sim preset, 224x224); reference {ref_s * 1000:.1f} ms/update on 1 core",
-        ["batch", "env-updates/s", "ms/update", "x reference", "compile s"],
-        rows,
-    )
+    if not args.no_speed:
+        speed, ref_s, rows = bench_speed(args, cfg, geom, windows)
+        payload.update(speed=speed, reference_s_per_update=ref_s)
+        print_table(
+            f"audio front-end (sim, 224x224); reference {ref_s * 1000:.1f} ms/update on 1 core",
+            ["batch", "env-updates/s", "ms/update", "x reference", "compile s"],
+            rows,
+        )
     if not args.no_real:
         real = real_one_core(args)
         payload["real_preset_one_core"] = real
@@ -436,7 +455,14 @@ def main(argv=None):
         payload["accuracy"] = acc
         print_table(
             f"localization / identification over {args.n_positions} positions",
-            ["condition", "median err cm", "p95 err cm", "id acc spotforming", "id acc 1 mic"],
+            [
+                "condition",
+                "median err cm",
+                "p95 err cm",
+                "< 2 cm",
+                "id acc spotforming",
+                "id acc 1 mic",
+            ],
             rows,
         )
     write_json(args.out, payload)
