@@ -727,6 +727,16 @@ def shade(spec: RenderSpec, rays: dict[str, jax.Array]) -> jax.Array:
 # ---------------------------------------------------------------------------------------------
 
 
+def _over_batch(fn, data):
+    """``fn(data)`` for one state; vmapped over any leading batch axes of ``data``."""
+    nd = jnp.ndim(data.geom_xpos)
+    if nd == 2:
+        return fn(data)
+    if nd < 2:
+        raise ValueError(f"data.geom_xpos must be (..., ngeom, 3), got a {nd}-d array")
+    return jax.vmap(lambda d: _over_batch(fn, d))(data)
+
+
 def render_data(
     model: Any,
     data: Any,
@@ -739,18 +749,23 @@ def render_data(
 
     Args:
         model: ``mujoco.MjModel`` or ``mujoco.mjx.Model``, static (closed over, not traced).
-        data: ``mjx.Data`` of one state after forward kinematics (vmap for a batch).
+        data: ``mjx.Data`` of one state after forward kinematics; leading batch axes, if any,
+            are vmapped over (the output gains the same leading axes).
         size: (H, W) image size in pixels, static.
         cameras: camera names, in output order.
         geomgroup: six flags; geom groups with flag 0 are not drawn.
         method: nearest-hit search, see :func:`cast_rays` (same image, different speed).
 
     Returns:
-        (n_cam, H, W, 3) uint8 RGB.
+        (..., n_cam, H, W, 3) uint8 RGB.
     """
     spec = build_spec(model, cameras, geomgroup)
-    c = _cast(spec, data, size, method)
-    return _shade(spec, c["index"], c["normal"], c["ray"])
+
+    def one(d):
+        c = _cast(spec, d, size, method)
+        return _shade(spec, c["index"], c["normal"], c["ray"])
+
+    return _over_batch(one, data)
 
 
 def render_segmentation_data(
@@ -766,10 +781,10 @@ def render_segmentation_data(
     Args: as :func:`render_data`.
 
     Returns:
-        (n_cam, H, W) int32.
+        (..., n_cam, H, W) int32.
     """
     spec = build_spec(model, cameras, geomgroup)
-    return cast_rays(spec, data, _check_size(size), method)["geom_id"]
+    return _over_batch(lambda d: cast_rays(spec, d, _check_size(size), method)["geom_id"], data)
 
 
 def env_model(env: Any) -> Any:
@@ -798,12 +813,12 @@ def render(
 
     Args:
         env: an environment from ``envs.make``.
-        state: its ``State`` (unbatched; vmap over a batch of states).
+        state: its ``State``, one or a batch (leading axes are vmapped over).
         size: (H, W) static image size in pixels.
         cameras: camera names, in output order (default ``("front", "side")``).
 
     Returns:
-        (n_cam, H, W, 3) uint8 RGB, i.e. (2, H, W, 3) for the default cameras.
+        (..., n_cam, H, W, 3) uint8 RGB, i.e. (2, H, W, 3) for one state and the default cameras.
     """
     return render_data(env_model(env), state.data, size, cameras)
 
@@ -814,5 +829,5 @@ def render_segmentation(
     size: tuple[int, int] = (96, 96),
     cameras: Sequence[str] = CAMERAS,
 ) -> jax.Array:
-    """Per-pixel geom ids of one environment state: (n_cam, H, W) int32, -1 for no geom."""
+    """Per-pixel geom ids of environment state(s): (..., n_cam, H, W) int32, -1 for no geom."""
     return render_segmentation_data(env_model(env), state.data, size, cameras)

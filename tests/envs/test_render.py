@@ -362,11 +362,12 @@ def test_real_scene_matches_mujoco():
     @jax.jit
     def f(s):
         rgb = jax.vmap(lambda x: envs.render(env, x, _SIZE))(s)
-        seg = jax.vmap(lambda x: R.render_segmentation(env, x, _SIZE))(s)
+        seg = R.render_segmentation(env, s, _SIZE)  # a batch, vmapped inside
         return rgb, seg
 
     rgb, seg = jax.tree.map(np.asarray, f(states))
     assert rgb.shape == (len(datas), 2, *_SIZE, 3) and rgb.dtype == np.uint8
+    assert seg.shape == (len(datas), 2, *_SIZE)
     for b, d in enumerate(datas):
         ids_ref, _, _ = _mujoco_rays(m, d, R.CAMERAS, _SIZE)
         agree = np.mean(seg[b] == ids_ref)
