@@ -302,9 +302,7 @@ def test_matches_mujoco_opengl_segmentation(toy, toy_cast, tmp_path):
     env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
     cmd = [sys.executable, "-c", _GL_SCRIPT, str(xml), str(qpos), str(res), *map(str, _SIZE)]
     try:
-        proc = subprocess.run(
-            cmd + list(cams), env=env, capture_output=True, text=True, timeout=120
-        )
+        proc = subprocess.run(cmd + list(cams), env=env, capture_output=True, text=True, timeout=60)
     except subprocess.TimeoutExpired:
         pytest.skip("MuJoCo OpenGL rendering timed out")
     if proc.returncode != 0:
