@@ -170,7 +170,7 @@ def _concrete(x):
     """``np.asarray(x)`` for a concrete value, ``None`` for a tracer (inside jit/vmap)."""
     try:
         return np.asarray(x)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError, TypeError):
         return None
 
 
