@@ -12,7 +12,15 @@ Usage::
 ``features`` is a dict: ``"spatial_map"`` (..., H, W, C) with C = n_arrays (variants A-D) or 3
 (variant E), ``"spectrogram"`` (..., H, W), ``"peak_xy"`` (..., 2) world metres, ``"doa"``
 (..., n_arrays, n_azimuths) normalized DOA scores, plus ``"nmf_iter"`` (...,) diagnostics. All of
-it is jittable and vmappable, and natively batched over any leading axes of ``window``.
+it is jittable and vmappable, and natively batched over any leading axes of ``window`` (prefer
+passing the batch directly over ``jax.vmap``: the NMF loop then skips its error check on the 9 of
+10 iterations that do not need it). The Spotforming peak is always picked on the plain map
+(variant A); the variants B-E only change the ``"spatial_map"`` the policy sees.
+
+Known limitation (measured in ``benchmarks/audio_frontend.py``): MUSIC is not power-weighted, so
+with two simultaneous sources the peak goes to the source that dominates more frequency bins (the
+broadband buzzer beats the bird call even 6 dB quieter). The paper's tasks have one sounding source
+at a time.
 
 Numbers are from the paper (Sec. 3.3, audio parameter table, "Differences between Simulation and
 Real-World Experiments"); fields marked "our choice" are where the paper is silent.

@@ -233,7 +233,7 @@ def bench_speed(args, cfg, geom, windows):
     fe = frontend.FrontEnd(cfg, geom)
     update = jax.jit(fe.update)
     for b in args.batches:
-        w = jnp.asarray(np.resize(windows, (b, *windows.shape[1:])))
+        w = jnp.asarray(windows)[jnp.arange(b) % len(windows)]  # tiled on the device
         state = fe.init(b)
         state, _ = update(state, w)  # first update (40 iterations) -> warm state
         jax.block_until_ready(state)
@@ -309,6 +309,7 @@ def _real_child():
 # ----------------------------------------------------------------------------- accuracy
 def bench_accuracy(args, cfg, geom):
     import jax
+    import jax.numpy as jnp
 
     from audio import frontend, spotforming
     from audio import stft as stft_lib
@@ -317,6 +318,41 @@ def bench_accuracy(args, cfg, geom):
     n = args.n_positions
     fe = frontend.FrontEnd(cfg, geom)
     run = jax.jit(lambda w: fe.update(fe.init(w.shape[0]), w)[1])
+
+    @jax.jit
+    def spot_at(w, xy):
+        """Spotforming steered at given positions (the true source: isolates the separation)."""
+        b, n_arr, m = w.shape[0], geom.n_arrays, geom.mics_per_array
+        X = stft_lib.stft(w, cfg.nfft, cfg.hop, cfg.stft_window)
+        X = X.reshape(b, n_arr, m, cfg.n_bins, cfg.n_frames)
+        d = xy[:, None, :] - geom.centers[None, :, :2]
+        st = fe.init(b)
+        return spotforming.spotforming(
+            X,
+            fe._mic_xy_rel,
+            jnp.arctan2(d[..., 1], d[..., 0]),
+            st["W"],
+            st["H"],
+            st["started"],
+            w_pattern=fe._w_pattern,
+            h_pattern=fe._h_pattern,
+            iter_initial=cfg.nmf_iter_initial,
+            iter_warm=cfg.nmf_iter_warm,
+            fs=cfg.fs_hz,
+            nfft=cfg.nfft,
+            hop=cfg.hop,
+            n_samples=cfg.n_samples,
+            window=cfg.stft_window,
+            c=cfg.c_mps,
+            nmf_tol=cfg.nmf_tol,
+            threshold=cfg.nmf_threshold,
+            max_ratio=cfg.nmf_max_mask_ratio,
+            spec_bins=cfg.spec_bins,
+            spec_norm=cfg.spec_normalization,
+            spec_percentiles=cfg.spec_percentiles,
+            log_eps=cfg.spec_log_eps,
+            out_hw=(cfg.spec_height, cfg.spec_width),
+        )[0]
 
     conds = {"clean": [], "snr20": [], "snr10": [], "interferer": []}
     pos, labels = [], []
@@ -349,6 +385,7 @@ def bench_accuracy(args, cfg, geom):
         mic = np.asarray(stft_lib.stft(np.stack(wins)[:, 0]))
         feats = {
             "spot": f["spectrogram"].reshape(n, -1),
+            "spot_true": np.asarray(spot_at(np.stack(wins), pos)).reshape(n, -1),
             "mic": np.asarray(
                 spotforming.resize(
                     spotforming.log_spectrogram(mic, cfg.spec_bins, cfg.spec_normalization),
@@ -369,6 +406,7 @@ def bench_accuracy(args, cfg, geom):
             "frac_within_2cm": float(np.mean(err < 0.02)),
             "id_acc_spotforming": acc["spot"],
             "id_acc_single_mic": acc["mic"],
+            "id_acc_spotforming_at_true_position": acc["spot_true"],
         }
         rows.append(
             [
@@ -377,6 +415,7 @@ def bench_accuracy(args, cfg, geom):
                 100 * np.percentile(err, 95),
                 float(np.mean(err < 0.02)),
                 acc["spot"],
+                acc["spot_true"],
                 acc["mic"],
             ]
         )
@@ -460,8 +499,9 @@ def main(argv=None):
                 "median err cm",
                 "p95 err cm",
                 "< 2 cm",
-                "id acc spotforming",
-                "id acc 1 mic",
+                "id spot",
+                "id spot@true pos",
+                "id 1 mic",
             ],
             rows,
         )
