@@ -1198,15 +1198,34 @@ class Trainer:
                 _JIT_CACHE.pop(next(iter(_JIT_CACHE)))
         return fn
 
+    def _abstract_state(self) -> TrainState:
+        """Shapes and dtypes of :meth:`init`'s result (no computation)."""
+        n = self.n_seeds
+        add = lambda x: jax.ShapeDtypeStruct((n, *x.shape), x.dtype)
+        scalar = jax.ShapeDtypeStruct((n,), jnp.int32)
+        return TrainState(
+            jax.tree.map(add, self._abs_params), jax.tree.map(add, self._abs_rest), scalar, scalar
+        )
+
     def init(self) -> TrainState:
-        """The step-0 state of every seed (seed axis, replicated over the mesh)."""
+        """The step-0 state of every seed (seed axis, replicated over the mesh).
+
+        Single process: each seed's model is created eagerly and the states are stacked (on
+        CPU this costs less than compiling the initializer; the values match ``cfg.create``).
+        Multi-process: one jitted, vmapped initializer with replicated outputs.
+        """
         cfg = self.cfg
 
-        def build():
-            def one(key):
-                _, params, rest = nnx.split(cfg.create(key), nnx.Param, ...)
-                return TrainState(params, rest, jnp.int32(0), jnp.int32(-1))
+        def one(key):
+            _, params, rest = nnx.split(cfg.create(key), nnx.Param, ...)
+            return TrainState(params, rest, jnp.int32(0), jnp.int32(-1))
 
+        if jax.process_count() == 1:
+            states = [one(k) for k in self.init_keys]
+            stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+            return jax.device_put(stacked, self._repl)
+
+        def build():
             return jax.jit(jax.vmap(one), out_shardings=self._repl)
 
         return self._cached(self._cache_key("init"), build)(self.init_keys)
@@ -1222,7 +1241,9 @@ class Trainer:
         return self._cached(key, build)(state.params)
 
     def _step_fn(self, phase_index: int, num_steps: int):
-        key = self._cache_key("step", phase_index, tuple(self._phase_bounds(num_steps)))
+        key = self._cache_key(
+            "step", phase_index, tuple(self._phase_bounds(num_steps)), self.n_seeds == 1
+        )
         return self._cached(key, lambda: self._build_step(phase_index, num_steps))
 
     def _build_step(self, phase_index: int, num_steps: int):
@@ -1238,10 +1259,17 @@ class Trainer:
             normalize=self.normalize,
             jit=False,
         )
-        batch_axis = 0 if self.batch_per_seed else None
+        per_seed = self.batch_per_seed
+        batch_axis = 0 if per_seed else None
+        single = self.n_seeds == 1
 
         def multi(state, opt_state, batch, train_keys):
             keys = jax.vmap(jax.random.fold_in)(train_keys, state.step)
+            if single:  # no vmap: plain (not batched) convolutions and matmuls
+                squeeze = lambda t: jax.tree.map(lambda x: x[0], t)
+                b = squeeze(batch) if per_seed else batch
+                out = one(squeeze(state), squeeze(opt_state), b, keys[0])
+                return jax.tree.map(lambda x: x[None], out)
             return jax.vmap(one, in_axes=(0, 0, batch_axis, 0))(state, opt_state, batch, keys)
 
         return jax.jit(
@@ -1339,7 +1367,7 @@ class Trainer:
                 stacklevel=3,
             )
         phase = int(meta.get("phase", 0))
-        abs_state = jax.eval_shape(self.init)
+        abs_state = self._abstract_state()
         abs_opt = jax.eval_shape(lambda s: self.init_opt(s, phase, num_steps), abs_state)
 
         def target(tree):

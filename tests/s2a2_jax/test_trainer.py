@@ -459,7 +459,7 @@ def test_three_seeds_vmapped_match_separate_runs():
 
 
 @pytest.mark.slow
-def test_per_seed_batches_and_phases():
+def test_per_seed_batches_and_phases(tmp_path):
     cfg = tiny_config(two_phase=True)
     tr = T.Trainer(cfg, seeds=(0, 1), batch_per_seed=True, **QUIET)
     assert [p.name for p in tr.phases] == ["head", "all"]
@@ -476,6 +476,15 @@ def test_per_seed_batches_and_phases():
     )
     full = tr.fit(stacked, 4)  # both phases: the body trains in phase "all"
     assert not np.allclose(full.state.params["body"]["kernel"].get_value(), body0)
+    # killed at the phase boundary and resumed: the second phase starts exactly as before
+    kw = dict(seeds=(0, 1), batch_per_seed=True, checkpoint_every=2, **QUIET)
+    with pytest.raises(Interrupt):
+        T.Trainer(cfg, run_dir=tmp_path, **kw).fit(_interrupting(stacked, 3), 4)
+    ck = T.load_checkpoint(tmp_path)
+    assert (ck.step, ck.phase, ck.meta["phase_names"]) == (2, 0, ["head", "all"])
+    resumed = T.Trainer(cfg, run_dir=tmp_path, **kw).fit(iter(stacked), 4, resume=True)
+    assert_trees_close(resumed.state, full.state, atol=1e-6)
+    assert_trees_close(resumed.opt_state, full.opt_state, atol=1e-6)
     with pytest.raises(ValueError, match="leading seed axis"):
         tr.fit(a, 1)
 
