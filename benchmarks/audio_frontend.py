@@ -244,12 +244,14 @@ def bench_speed(args, cfg, geom, windows):
     ref = ReferenceFrontEnd(cfg, geom)
     with threadpool_limits(1):
         ref.update(windows[0])  # first update (initial NMF)
-        times = []
+        times, cpu = [], []
         for i in range(args.ref_updates):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             ref.update(windows[(i + 1) % len(windows)])
             times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
     ref_s = float(np.median(times))
+    print(f"reference: {ref_s * 1e3:.1f} ms/update wall, {np.median(cpu) * 1e3:.1f} ms CPU")
     for r in results:
         r["ratio_vs_reference"] = r["updates_per_s"] * ref_s
         rows.append(
@@ -303,7 +305,14 @@ def _real_child():
     update = jax.jit(fe.update)
     state, _ = update(fe.init(None), win)
     t = time_fn(lambda s, x: update(s, x)[1], state, win, n_repeat=10)
-    print("REAL_RESULT " + json.dumps({**t, "updates_per_s": 1.0 / t["median_s"]}))
+    # CPU seconds per update (robust to other processes sharing the core).
+    c0 = time.process_time()
+    for _ in range(5):
+        jax.block_until_ready(update(state, win))
+    cpu_s = (time.process_time() - c0) / 5
+    out = {**t, "updates_per_s": 1.0 / t["median_s"], "cpu_s_per_update": cpu_s}
+    out["updates_per_cpu_s"] = 1.0 / cpu_s
+    print("REAL_RESULT " + json.dumps(out))
 
 
 # ----------------------------------------------------------------------------- accuracy
@@ -488,7 +497,10 @@ def main(argv=None):
     if not args.no_real:
         real = real_one_core(args)
         payload["real_preset_one_core"] = real
-        print(f"real preset, one stream, one CPU core: {real.get('updates_per_s', real)} updates/s")
+        print(
+            f"real preset, one stream, one CPU core: {real.get('updates_per_s', real)} updates/s "
+            f"wall; {real.get('updates_per_cpu_s')} per CPU-second"
+        )
     if args.accuracy:
         acc, rows = bench_accuracy(args, dataclasses.replace(cfg, batch_chunk=0), geom)
         payload["accuracy"] = acc
