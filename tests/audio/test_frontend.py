@@ -1,7 +1,8 @@
 """Front-end tests: localization and identification on pyroomacoustics-rendered scenes, bad input.
 
 All windows (the >= 50 localization positions, the identification set, a silent window and one with
-a dead microphone) go through ONE jitted batched update, so the suite compiles the front-end once.
+a dead microphone) go through ONE jitted batched update (twice: first and warm-started), inside
+one test, so the front-end is compiled once and the scene is rendered once even under xdist.
 """
 
 import dataclasses
@@ -52,8 +53,7 @@ def render(geom, positions, signals, order=3, absorption=0.3):
     return room.mic_array.signals[:, 4000 : 4000 + FS].astype(np.float32)
 
 
-@pytest.fixture(scope="module")
-def scene():
+def _scene():
     """Rendered windows, true positions, labels, and the features of one batched update."""
     geom = arrays.sim_layout()
     cfg = frontend.AudioConfig.preset("sim")
@@ -90,8 +90,7 @@ def scene():
     }
 
 
-@pytest.mark.slow
-def test_localization_peak_xy(scene):
+def _check_localization_peak_xy(scene):
     err = np.linalg.norm(scene["f1"]["peak_xy"][:N_POS] - scene["pos"], axis=-1)
     assert np.median(err) <= 0.01, np.sort(err)
     assert np.percentile(err, 95) <= 0.02, np.sort(err)
@@ -100,8 +99,7 @@ def test_localization_peak_xy(scene):
     assert np.median(err2) <= 0.01
 
 
-@pytest.mark.slow
-def test_identification_nearest_centroid(scene):
+def _check_identification_nearest_centroid(scene):
     spec = scene["f1"]["spectrogram"][:N_POS].reshape(N_POS, -1)
     y = scene["labels"]
     train = np.arange(N_POS) < 16  # centroids from 16 positions, tested on 40 held-out ones
@@ -111,8 +109,7 @@ def test_identification_nearest_centroid(scene):
     assert acc >= 0.99, acc
 
 
-@pytest.mark.slow
-def test_output_shapes_ranges_and_warm_start(scene):
+def _check_output_shapes_ranges_and_warm_start(scene):
     f1, f2, cfg, geom = scene["f1"], scene["f2"], scene["cfg"], scene["geom"]
     b = scene["batch"].shape[0]
     assert f1["spatial_map"].shape == (b, 224, 224, geom.n_arrays)
@@ -130,14 +127,23 @@ def test_output_shapes_ranges_and_warm_start(scene):
     assert bool(np.all(np.asarray(scene["state1"]["started"])))
 
 
-@pytest.mark.slow
-def test_silent_and_dead_microphone_windows_are_finite(scene):
+def _check_silent_and_dead_microphone_windows_are_finite(scene):
     for f in (scene["f1"], scene["f2"]):
         for k, v in f.items():
             assert np.all(np.isfinite(v[N_POS:])), k
     # The window with a dead microphone still localizes its source.
     err = np.linalg.norm(scene["f1"]["peak_xy"][N_POS + 1] - scene["pos"][0])
     assert err < 0.03, err
+
+
+@pytest.mark.slow
+def test_rendered_scenes_localization_identification_robustness():
+    """One test (one fixture build, even under pytest-xdist) for all the rendered-scene checks."""
+    scene = _scene()
+    _check_localization_peak_xy(scene)
+    _check_identification_nearest_centroid(scene)
+    _check_output_shapes_ranges_and_warm_start(scene)
+    _check_silent_and_dead_microphone_windows_are_finite(scene)
 
 
 def test_bad_window_shapes_raise():
