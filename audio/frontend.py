@@ -129,7 +129,8 @@ class AudioConfig:
     spec_width: int = 224
     """Spectrogram columns (time)."""
     batch_chunk: int = 0
-    """Process large batches in sequential chunks of this size (0: all at once; saves memory)."""
+    """Process a batch in sequential chunks of this size (0: all at once). Measured: 8 on the CPU
+    (cache-sized intermediates, about 25 % faster at batch 64), about 1024 on a GPU (memory)."""
 
     def __post_init__(self):
         def bad(name, allowed):

@@ -443,7 +443,9 @@ def main(argv=None):
     ap.add_argument("--batches", default=None, help="comma-separated batch sizes")
     ap.add_argument("--n-repeat", type=int, default=3, help="timed runs per batch")
     ap.add_argument("--ref-updates", type=int, default=3, help="timed reference updates")
-    ap.add_argument("--chunk", type=int, default=0, help="AudioConfig.batch_chunk (0: off)")
+    ap.add_argument(
+        "--chunk", type=int, default=0, help="AudioConfig.batch_chunk (0: 8 on CPU, 1024 on GPU)"
+    )
     ap.add_argument("--accuracy", action="store_true", help="also run the accuracy table")
     ap.add_argument("--n-positions", type=int, default=50, help="positions for --accuracy")
     ap.add_argument("--no-real", action="store_true", help="skip the one-core robot preset run")
@@ -466,8 +468,10 @@ def main(argv=None):
     on_gpu = jax.default_backend() != "cpu"
     default = "1,64,256,1024,4096" if on_gpu else "1,8,64"
     args.batches = parse_batches(args.batches or default)
-    if on_gpu and args.chunk == 0:
-        args.chunk = 1024  # bounds the STFT/MUSIC intermediates of large batches
+    if args.chunk == 0:
+        # Chunks bound the STFT/MUSIC intermediates: on the CPU, 8 windows keep them in cache
+        # (measured 117 vs 155 ms/update at batch 64); on the GPU, 1024 bounds the memory.
+        args.chunk = 1024 if on_gpu else 8
     cfg = dataclasses.replace(
         frontend.AudioConfig.preset("sim"),
         batch_chunk=args.chunk,
