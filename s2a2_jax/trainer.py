@@ -1571,6 +1571,7 @@ class Trainer:
         last_metrics: dict = {}
         consumed = start_step
         t_log, n_log = time.perf_counter(), 0
+        t_start = t_log
 
         def log_now(step):
             nonlocal pending, t_log, n_log, last_metrics
@@ -1579,14 +1580,20 @@ class Trainer:
             host = jax.device_get(pending)
             self._check_finite(state, mgr, last_ckpt)
             dt = time.perf_counter() - t_log
+            # Mean over the steps since the last fetch; the learning rate of the last step.
             last_metrics = {k: np.mean([m[k] for m in host], axis=0) for k in host[-1]}
+            if "lr" in host[-1]:
+                last_metrics["lr"] = np.asarray(host[-1]["lr"])
             if logger is not None:
                 logger.log(
                     "train",
                     step,
                     self.phases[phase].name,
                     last_metrics,
-                    {"steps_per_s": n_log / max(dt, 1e-9)},
+                    {
+                        "steps_per_s": n_log / max(dt, 1e-9),
+                        "elapsed_s": time.perf_counter() - t_start,
+                    },
                 )
             pending, t_log, n_log = [], time.perf_counter(), 0
             return last_metrics

@@ -538,3 +538,12 @@ def test_trainer_rejects_bad_arguments():
     tr = T.Trainer(cfg, devices=jax.devices()[:1], progress=False)
     with pytest.raises(ValueError, match="ran out"):
         tr.fit(iter(make_batches(cfg, 1)), 2)
+
+
+def test_init_distributed_reads_env(monkeypatch):
+    monkeypatch.delenv("JAX_COORDINATOR_ADDRESS", raising=False)
+    assert T.init_distributed() is False
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "localhost:12345")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "two")
+    with pytest.raises(ValueError, match="JAX_NUM_PROCESSES must be an integer"):
+        T.init_distributed()
