@@ -239,7 +239,10 @@ def bench_speed(args, cfg, geom, windows):
         jax.block_until_ready(state)
         t = time_fn(lambda s, x: update(s, x)[1], state, w, n_repeat=args.n_repeat)
         ups = b / t["median_s"]
-        results.append({"batch": b, **t, "updates_per_s": ups})
+        c0 = time.process_time()  # CPU seconds of all threads (meaningful on the CPU backend)
+        jax.block_until_ready(update(state, w))
+        cpu_ms = (time.process_time() - c0) / b * 1e3
+        results.append({"batch": b, **t, "updates_per_s": ups, "cpu_ms_per_update": cpu_ms})
         print(f"batch {b}: {ups:,.1f} env-updates/s (median {t['median_s']:.4f} s)", flush=True)
     ref = ReferenceFrontEnd(cfg, geom)
     with threadpool_limits(1):
@@ -251,6 +254,7 @@ def bench_speed(args, cfg, geom, windows):
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
     ref_s = float(np.median(times))
+    ref_cpu_ms = float(np.median(cpu)) * 1e3
     print(f"reference: {ref_s * 1e3:.1f} ms/update wall, {np.median(cpu) * 1e3:.1f} ms CPU")
     for r in results:
         r["ratio_vs_reference"] = r["updates_per_s"] * ref_s
@@ -260,10 +264,12 @@ def bench_speed(args, cfg, geom, windows):
                 r["updates_per_s"],
                 1000 / r["updates_per_s"],
                 r["ratio_vs_reference"],
+                r["cpu_ms_per_update"],
+                ref_cpu_ms / r["cpu_ms_per_update"],
                 r["compile_s"],
             ]
         )
-    return results, ref_s, rows
+    return results, (ref_s, ref_cpu_ms), rows
 
 
 def real_one_core(args) -> dict:
@@ -491,11 +497,21 @@ def main(argv=None):
     )
     payload = {"config": dataclasses.asdict(cfg)}
     if not args.no_speed:
-        speed, ref_s, rows = bench_speed(args, cfg, geom, windows)
-        payload.update(speed=speed, reference_s_per_update=ref_s)
+        speed, (ref_s, ref_cpu_ms), rows = bench_speed(args, cfg, geom, windows)
+        payload.update(
+            speed=speed, reference_s_per_update=ref_s, reference_cpu_ms_per_update=ref_cpu_ms
+        )
         print_table(
             f"audio front-end (sim, 224x224); reference {ref_s * 1000:.1f} ms/update on 1 core",
-            ["batch", "env-updates/s", "ms/update", "x reference", "compile s"],
+            [
+                "batch",
+                "env-updates/s",
+                "ms/update",
+                "x reference",
+                "CPU ms/update",
+                "x ref (CPU time)",
+                "compile s",
+            ],
             rows,
         )
     if not args.no_real:
