@@ -28,7 +28,23 @@ Conventions:
 * The key of step ``n`` (0-based) of seed ``s`` is ``fold_in(train_key_s, n)`` with
   ``train_key_s = fold_in(key(s), 1)``; the model is created from ``fold_in(key(s), 0)``. So a
   seed trains identically alone or inside a multi-seed run, and a resumed run draws the same
-  keys as an uninterrupted one.
+  keys as an uninterrupted one. (Alone, one seed runs without ``vmap``; the vmapped multi-seed
+  step agrees with it to float32 rounding, not bit for bit.)
+* Batches: host numpy dicts in the policy layout of ``policies.base``; ``rgb`` may come as
+  uint8 (converted to [0, 1] on the device, a quarter of the transfer) and other float arrays
+  in any float dtype (cast to float32). When the config carries ``norm_stats``, the step
+  normalizes the batch on the device (``policies.base.normalize_batch``).
+* Phases (VQ-BeT): ``cfg.phases = ((name, steps), ...)`` run in order, each with a fresh
+  optimizer state (``cfg.optimizer_for(name)``), only ``model.trainable(name)`` updated, and
+  ``model.loss(batch, key, phase=name)``. The phase is stored with each checkpoint; a resume
+  inside or at the end of a phase continues exactly.
+* Checkpoints (``run_dir/checkpoints/<step>/``, orbax, written to a temporary folder and
+  renamed): ``model`` (``{"params", "rest"}`` as plain nested dicts, seed axis first), ``opt``
+  (the optax state), ``norm`` (normalization statistics) and ``meta`` (JSON: format tag, policy
+  config, step, phase, seeds, raw RNG key data, data-loader position, run length). Starting a
+  fresh run in a folder that holds checkpoints is refused unless ``resume`` or ``overwrite``.
+* Compiled functions are cached per (config, mesh, schedule, seed-count) setup, so a second
+  Trainer of the same setup in one process (a resume, a sweep) does not compile again.
 * Multi-seed batches: by default all seeds see the *same* batch each step (one data stream, one
   host-to-device copy; the seeds differ in initialization and in every random draw of the loss).
   With ``batch_per_seed=True`` the iterator yields arrays with a leading seed axis
@@ -38,7 +54,8 @@ Conventions:
 * Multi-host: set ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` (or
   run under a cluster manager that ``jax.distributed`` detects and set only the address) and
   call :func:`init_distributed` before any other JAX call; each process then feeds its own
-  ``B / n_processes`` slice of the global batch, and only process 0 writes logs.
+  ``B / n_processes`` slice of the global batch, and only process 0 writes logs. Checkpoints
+  need a folder all processes share.
 """
 
 from __future__ import annotations
@@ -47,6 +64,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import socket
 import struct as _struct
 import time
@@ -860,6 +878,16 @@ def _savable(tree: Any) -> Any:
     return jax.tree.map(conv, tree)
 
 
+def _array_tree(x: Any) -> Any:
+    """Nested dicts with numpy leaves: lists/tuples of numbers become arrays (so statistics
+    given as ``NormStats.to_dict()`` lists are stored as arrays, not one scalar per entry)."""
+    if isinstance(x, Mapping):
+        return {str(k): _array_tree(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)) and not all(isinstance(v, (int, float, bool)) for v in x):
+        return {str(i): _array_tree(v) for i, v in enumerate(x)}
+    return np.asarray(x)
+
+
 def _numpy_restore_args(metadata: Any) -> Any:
     ocp = _ocp()
     tree = getattr(metadata, "tree", metadata)
@@ -1067,6 +1095,8 @@ class Trainer:
         phases: override of the config's phases (see :func:`phases_of`).
         progress: show a rich progress bar (process 0 only).
         tensorboard: write TensorBoard event files.
+        overwrite: a fresh (not resumed) run deletes checkpoints already in ``run_dir``
+            instead of refusing to start.
     """
 
     def __init__(
@@ -1089,6 +1119,7 @@ class Trainer:
         phases: Sequence[Any] | None = None,
         progress: bool = True,
         tensorboard: bool = True,
+        overwrite: bool = False,
     ):
         seeds = [int(s) for s in seeds]
         if not seeds or len(set(seeds)) != len(seeds):
@@ -1123,6 +1154,7 @@ class Trainer:
         self.grad_clip_norm = grad_clip_norm
         self.progress = progress
         self.tensorboard = tensorboard
+        self.overwrite = overwrite
         self._repl = NamedSharding(self.mesh, P())
         spec = P(None, "data") if batch_per_seed else P("data")
         self._batch_sharding = NamedSharding(self.mesh, spec)
@@ -1323,7 +1355,7 @@ class Trainer:
             "rng_keys": np.asarray(jax.random.key_data(self.train_keys)).tolist(),
             "data_position": _jsonable(data_position),
             "has_norm_stats": self.norm_stats is not None
-            and bool(jax.tree.leaves(self.norm_stats)),
+            and bool(jax.tree.leaves(_array_tree(self.norm_stats))),
             "batch_per_seed": self.batch_per_seed,
             "lr_scale": self.lr_scale,
             "saved_at_unix_s": time.time(),
@@ -1338,8 +1370,7 @@ class Trainer:
             "meta": ocp.args.JsonSave(meta),
         }
         if meta["has_norm_stats"]:
-            norm = jax.tree.map(np.asarray, self.norm_stats)
-            items["norm"] = ocp.args.PyTreeSave(norm)
+            items["norm"] = ocp.args.PyTreeSave(_array_tree(self.norm_stats))
         mgr.save(step, args=ocp.args.Composite(**items), force=True)
 
     def _restore(self, mgr, step: int, num_steps: int):
@@ -1430,6 +1461,9 @@ class Trainer:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
         mgr = None
         if self.run_dir is not None:
+            ckpt_dir = self.run_dir / "checkpoints"
+            if self.overwrite and not resume and ckpt_dir.exists() and jax.process_index() == 0:
+                shutil.rmtree(ckpt_dir)
             mgr = checkpoint_manager(self.run_dir / "checkpoints", keep=self.keep_checkpoints)
         start_step, phase, data_position = 0, 0, None
         state = opt_state = None
@@ -1437,7 +1471,8 @@ class Trainer:
             if mgr is not None and mgr.latest_step() is not None and not resume:
                 raise ValueError(
                     f"{mgr.directory} already holds checkpoints (steps {list(mgr.all_steps())}); "
-                    "pass resume=True to continue that run, or use a new run directory"
+                    "pass resume=True to continue that run, overwrite=True to replace it, or "
+                    "use a new run directory"
                 )
             if resume and mgr is not None and mgr.latest_step() is not None:
                 start_step = mgr.latest_step()

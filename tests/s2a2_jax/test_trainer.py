@@ -355,6 +355,13 @@ def test_resume_continues_exactly(tmp_path):
     )
     kept = sorted(int(p.name) for p in (run3 / "checkpoints").iterdir() if p.name.isdigit())
     assert kept == [3, 4]
+    # overwrite=True replaces the finished run with a fresh one
+    fresh = T.Trainer(
+        cfg, run_dir=run3, seeds=(3,), checkpoint_every=3, overwrite=True, **QUIET
+    ).fit(list(data), 4)
+    kept = sorted(int(p.name) for p in (run3 / "checkpoints").iterdir() if p.name.isdigit())
+    assert kept == [3, 4] and fresh.checkpoints == [3, 4]
+    assert_trees_close(fresh.state, full.state, atol=0)
 
 
 @pytest.mark.slow
@@ -436,6 +443,12 @@ def test_load_checkpoint_without_run_objects(tmp_path):
     ]
     with pytest.raises(FileNotFoundError, match="available steps"):
         T.load_checkpoint(tmp_path, step=99)
+    # without explicit statistics, the config's NormStats are stored (as arrays)
+    T.Trainer(cfg, run_dir=tmp_path / "b", seeds=(0, 7), **QUIET).fit(list(data), 3)
+    stored = T.load_checkpoint(tmp_path / "b").norm_stats
+    for key, feats in cfg.norm_stats.to_dict().items():
+        for name, values in feats.items():
+            np.testing.assert_allclose(stored[key][name], values, rtol=1e-6)
 
 
 # ------------------------------------------------------------------------------------------
