@@ -89,6 +89,8 @@ class TinyPolicy(nnx.Module):
         self.bn = nnx.BatchNorm(cfg.hidden, momentum=0.9, rngs=rngs)
         self.frozen_scale = Buffer(jnp.linspace(0.5, 1.5, cfg.hidden))
         self.head = nnx.Linear(cfg.hidden, cfg.horizon * cfg.d_action, rngs=rngs)
+        # RNG state in the model (typed key + counter in ``rest``): advanced by every loss call.
+        self.noise = nnx.Rngs(noise=jax.random.fold_in(key, 7))
 
     def features(self, obs):
         rgb = obs["rgb"][:, -1].mean(axis=(2, 3)).reshape(obs["rgb"].shape[0], -1)
@@ -98,6 +100,8 @@ class TinyPolicy(nnx.Module):
         h = self.body(self.features(obs))
         self.bn.use_running_average = not train
         h = jax.nn.relu(self.bn(h)) * self.frozen_scale[...]
+        if train:
+            h = h + 1e-3 * jax.random.normal(self.noise.noise(), h.shape)
         if train and self.cfg.dropout > 0:
             keep = jax.random.bernoulli(key, 1.0 - self.cfg.dropout, h.shape)
             h = jnp.where(keep, h / (1.0 - self.cfg.dropout), 0.0)
@@ -166,8 +170,15 @@ class CountingStream:
         self.i = int(d["i"])
 
 
+def to_numpy(x):
+    """numpy copy of an array leaf (typed PRNG keys as their raw key data)."""
+    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        x = jax.random.key_data(x)
+    return np.array(x)
+
+
 def leaves(tree):
-    return [np.asarray(x) for x in jax.tree.leaves(tree)]
+    return [to_numpy(x) for x in jax.tree.leaves(tree)]
 
 
 def assert_trees_close(a, b, atol=1e-6, rtol=1e-6):
@@ -284,7 +295,7 @@ def test_train_step_trains_params_only_and_updates_batch_stats():
     graphdef, state = T.init_state(cfg, jax.random.key(0))
     tx = T.make_optimizer(cfg, total_steps=10)
     opt_state = tx.init(state.params)
-    before = jax.tree.map(np.array, state)
+    before = jax.tree.map(to_numpy, state)
     step = T.make_train_step(graphdef, tx, cfg=cfg, schedule=T.lr_schedule(cfg, 10))
     batch = make_batches(cfg, 1)[0]
     new, opt_state, metrics = step(state, opt_state, batch, jax.random.key(5))
@@ -479,7 +490,7 @@ def test_per_seed_batches_and_phases(tmp_path):
     assert tr.phases[0].optimizer.name == "adam"
     a, b = make_batches(cfg, 4, seed=0), make_batches(cfg, 4, seed=1)
     stacked = [jax.tree.map(lambda x, y: np.stack([x, y]), x, y) for x, y in zip(a, b, strict=True)]
-    init = jax.tree.map(np.array, tr.init())
+    init = jax.tree.map(to_numpy, tr.init())
     head_only = tr.fit(stacked, 2)  # phase "head" only
     body0 = init.params["body"]["kernel"].get_value()
     np.testing.assert_array_equal(head_only.state.params["body"]["kernel"].get_value(), body0)
