@@ -1199,6 +1199,14 @@ class Trainer:
         sched = lr_schedule(opt, max(end - start, 1), self.lr_scale)
         return tx, sched, start
 
+    def _schedule_key(self, phase_index: int, num_steps: int) -> tuple:
+        """What a phase's compiled step depends on besides the setup: its start step, and its
+        length only where the schedule uses it (``cosine``)."""
+        start, end = self._phase_bounds(num_steps)[phase_index]
+        phase = self.phases[phase_index]
+        opt = _optimizer_preset(phase.optimizer if phase.optimizer is not None else self.cfg)
+        return (phase_index, start, end - start if opt.schedule == "cosine" else None)
+
     def _cache_key(self, *parts) -> Any:
         """Key of the compiled-function cache shared by Trainers of the same setup (None when
         something is unhashable: no caching)."""
@@ -1269,13 +1277,11 @@ class Trainer:
             tx, _, _ = self._tx(phase_index, num_steps)
             return jax.jit(jax.vmap(tx.init), out_shardings=self._repl)
 
-        key = self._cache_key("opt", phase_index, tuple(self._phase_bounds(num_steps)))
+        key = self._cache_key("opt", self._schedule_key(phase_index, num_steps))
         return self._cached(key, build)(state.params)
 
     def _step_fn(self, phase_index: int, num_steps: int):
-        key = self._cache_key(
-            "step", phase_index, tuple(self._phase_bounds(num_steps)), self.n_seeds == 1
-        )
+        key = self._cache_key("step", self._schedule_key(phase_index, num_steps), self.n_seeds == 1)
         return self._cached(key, lambda: self._build_step(phase_index, num_steps))
 
     def _build_step(self, phase_index: int, num_steps: int):
@@ -1327,6 +1333,8 @@ class Trainer:
                     f"global batch size {global_b} (batch{jax.tree_util.keystr(path)}) must be "
                     f"divisible by the {n_dev} devices of the data mesh"
                 )
+        if jax.process_count() == 1:  # one batched transfer of the whole tree
+            return jax.device_put(host, self._batch_sharding)
         return jax.tree.map(
             lambda x: jax.make_array_from_process_local_data(self._batch_sharding, x), host
         )
