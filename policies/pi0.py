@@ -1,0 +1,780 @@
+"""A pi0-style flow-matching policy (Black et al. 2024) at configurable scale, in Flax NNX.
+
+Structure (paper Appendix "pi0", openpi's ``pi0.py`` layout):
+
+* **Prefix** (bidirectional): SigLIP-style ViT tokens of every camera (patches, learned positions,
+  pre-LN blocks) linearly projected to the backbone width, then the tokens of the acoustic inputs:
+  a ResNet-18 per acoustic modality (spatial map with N channels, spectrogram with 1), a 1x1
+  projection of its feature map to the backbone width, plus 2-D sinusoidal positions. No text
+  tokens: there is one task prompt per dataset here (deviation: the paper keeps a text prompt).
+* **Suffix**: one state token (state zero-padded to ``max_state_dim`` = 32, linearly embedded) and
+  ``horizon`` action tokens (noised actions zero-padded to ``max_action_dim`` = 32, embedded,
+  concatenated with a sinusoidal embedding of the flow time and mixed by a swish MLP).
+* **Backbone**: a Gemma-style decoder (RMSNorm with (1 + scale), rotary positions, GeGLU gated MLP,
+  multi-query attention) made of two experts of equal depth and head layout: the prefix expert
+  (PaliGemma's Gemma-2B in the paper preset) processes prefix tokens, the action expert
+  (Gemma-300M) suffix tokens; in every layer both compute their own q/k/v from their own weights
+  and attend *jointly* over the concatenated sequence, then apply their own output projection
+  and MLP. The attention mask (:func:`make_attn_mask`) has the pi0 block pattern: prefix tokens
+  see the whole prefix; the state token sees the prefix and itself; action tokens see everything.
+* **Flow matching** (:func:`flow_matching_targets`): t ~ Beta(1.5, 1) * 0.999 + 0.001, x_t =
+  t e + (1 - t) a, target velocity u = e - a, loss = mean over (real) action dims and unpadded
+  steps of (v - u)^2.
+* **Sampling**: 10 Euler steps from t = 1 (noise) to t = 0 (:func:`euler_integrate`); the prefix
+  runs once and its keys/values are cached (:meth:`Pi0.prefix_kv`), each step runs only the suffix
+  through the action expert (:meth:`Pi0.velocity_cached`).
+
+Precision: ``cfg.dtype = "bfloat16"`` (paper preset) computes matmuls in bf16 with float32
+parameters, float32 softmax/normalization statistics and a float32 loss. ``cfg.remat = True``
+(paper preset) wraps every backbone and ViT layer in ``nnx.remat`` (gradient checkpointing).
+Gradient clipping at 1.0 is in the optimizer preset (``OPTIMIZER_PRESETS["pi0"]``).
+
+The paper fine-tunes pretrained weights (``lerobot/pi0_base``); none can be downloaded here, so
+every preset trains from scratch. The ``paper`` preset has the pretrained model's shapes (SigLIP
+So400m/14, Gemma-2B width 2048 / depth 18 / MLP 16384 / 8 query heads / 1 KV head / head 256,
+Gemma-300M expert width 1024 / MLP 4096) for users who bring converted weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from policies import base, encoders
+
+f32 = jnp.float32
+
+# --------------------------------------------------------------------------------------------
+# Masks, rotary positions, flow matching, Euler
+# --------------------------------------------------------------------------------------------
+
+
+def make_attn_mask(input_mask: jax.Array, ar_mask: jax.Array) -> jax.Array:
+    """Block attention mask from per-token flags (openpi's ``make_attn_mask`` rule).
+
+    Token i may attend to token j iff ``cumsum(ar)[j] <= cumsum(ar)[i]`` and both are valid: a
+    token with ``ar = 1`` starts a new block that earlier tokens cannot see; tokens with
+    ``ar = 0`` share the block of the token before them (bidirectional inside a block).
+
+    Args:
+        input_mask: (B, L) bool, True for real tokens.
+        ar_mask: (L,) or (B, L) int/bool, 1 where a new causal block starts.
+
+    Returns:
+        (B, L, L) bool, ``mask[b, i, j]`` = query i may attend to key j.
+    """
+    ar = jnp.broadcast_to(jnp.asarray(ar_mask, jnp.int32), input_mask.shape)
+    cum = jnp.cumsum(ar, axis=-1)
+    allowed = cum[:, None, :] <= cum[:, :, None]
+    valid = input_mask[:, None, :] & input_mask[:, :, None]
+    return allowed & valid
+
+
+def apply_rope(x: jax.Array, positions: jax.Array, max_wavelength: float = 10_000.0) -> jax.Array:
+    """Rotary position embedding (Gemma layout: the two halves of the head dim are rotated).
+
+    Args:
+        x: (B, L, H, D) queries or keys, D even.
+        positions: (B, L) integer or float token positions.
+
+    Returns:
+        (B, L, H, D) rotated, same dtype as ``x`` (the rotation is computed in float32).
+    """
+    d = x.shape[-1]
+    freq_exponents = 2.0 * jnp.arange(d // 2, dtype=f32) / d
+    timescale = max_wavelength**freq_exponents
+    radians = positions.astype(f32)[..., None] / timescale  # (B, L, D/2)
+    radians = radians[..., None, :]  # (B, L, 1, D/2)
+    sin, cos = jnp.sin(radians), jnp.cos(radians)
+    x1, x2 = jnp.split(x.astype(f32), 2, axis=-1)
+    out = jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1)
+    return out.astype(x.dtype)
+
+
+def time_embedding(t: jax.Array, dim: int, min_period: float = 4e-3, max_period: float = 4.0):
+    """Sinusoidal embedding of the flow time (openpi's ``posemb_sincos``).
+
+    Args:
+        t: (B,) times in [0, 1].
+        dim: embedding size (even).
+
+    Returns:
+        (B, dim) float32 ``[sin(2 pi t / p), cos(2 pi t / p)]`` over log-spaced periods p.
+    """
+    if dim % 2:
+        raise ValueError(f"time embedding dim must be even, got {dim}")
+    fraction = jnp.linspace(0.0, 1.0, dim // 2, dtype=f32)
+    period = min_period * (max_period / min_period) ** fraction
+    arg = t.astype(f32)[:, None] * (2.0 * jnp.pi / period)[None, :]
+    return jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
+
+
+def sample_flow_time(key: jax.Array, batch_size: int, alpha: float = 1.5, beta: float = 1.0):
+    """Flow time ``t = 0.999 * Beta(alpha, beta) + 0.001`` (pi0), shape (B,) float32."""
+    return jax.random.beta(key, alpha, beta, (batch_size,), f32) * 0.999 + 0.001
+
+
+def flow_matching_targets(actions: jax.Array, noise: jax.Array, t: jax.Array):
+    """Noised actions and the target velocity of the linear path.
+
+    Args:
+        actions: (B, H, d) clean actions a.
+        noise: (B, H, d) standard normal e.
+        t: (B,) flow time.
+
+    Returns:
+        ``(x_t, u)``: x_t = t e + (1 - t) a and u = e - a, both (B, H, d).
+    """
+    tt = t[:, None, None]
+    return tt * noise + (1.0 - tt) * actions, noise - actions
+
+
+def euler_integrate(velocity_fn, x1: jax.Array, n_steps: int) -> jax.Array:
+    """Integrates dx/dt = v(x, t) with ``n_steps`` Euler steps from t = 1 down to t = 0.
+
+    Args:
+        velocity_fn: ``v(x, t) -> dx/dt`` with x like ``x1`` and t a (B,) float32 array.
+        x1: (B, ...) state at t = 1 (noise).
+        n_steps: number of equal steps (dt = -1 / n_steps).
+
+    Returns:
+        x at t = 0, same shape and dtype as ``x1``.
+    """
+    if n_steps < 1:
+        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    dt = -1.0 / n_steps
+    b = x1.shape[0]
+
+    def step(x, i):
+        t = jnp.full((b,), 1.0 + i * dt, f32)
+        return x + dt * velocity_fn(x, t).astype(x.dtype), None
+
+    x0, _ = jax.lax.scan(step, x1, jnp.arange(n_steps, dtype=f32))
+    return x0
+
+
+# --------------------------------------------------------------------------------------------
+# Gemma-style blocks
+# --------------------------------------------------------------------------------------------
+
+
+class RMSNorm(nnx.Module):
+    """Gemma RMSNorm: ``x / sqrt(mean(x^2) + eps) * (1 + scale)``, scale initialised to 0."""
+
+    def __init__(self, dim: int, eps: float = 1e-6):
+        self.scale = nnx.Param(jnp.zeros((dim,), f32))
+        self.eps = eps
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        xf = x.astype(f32)
+        y = xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + self.eps)
+        return (y * (1.0 + self.scale[...])).astype(x.dtype)
+
+
+class GatedMLP(nnx.Module):
+    """Gemma feed-forward: ``down(gelu_tanh(gate(x)) * up(x))``."""
+
+    def __init__(self, width: int, hidden: int, *, dtype, rngs: nnx.Rngs):
+        kw = dict(use_bias=False, dtype=dtype, rngs=rngs)
+        self.gate = nnx.Linear(width, hidden, **kw)
+        self.up = nnx.Linear(width, hidden, **kw)
+        self.down = nnx.Linear(hidden, width, **kw)
+
+    def __call__(self, x):
+        return self.down(jax.nn.gelu(self.gate(x), approximate=True) * self.up(x))
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertShape:
+    """Layer shape of one backbone expert.
+
+    Attributes:
+        width: residual stream width.
+        mlp_dim: gated-MLP hidden size.
+    """
+
+    width: int
+    mlp_dim: int
+
+
+class ExpertLayer(nnx.Module):
+    """One expert's weights of one backbone layer (the attention itself is shared)."""
+
+    def __init__(self, shape: ExpertShape, n_heads, n_kv_heads, head_dim, *, dtype, rngs):
+        kw = dict(use_bias=False, dtype=dtype, rngs=rngs)
+        self.n_heads, self.n_kv_heads, self.head_dim = n_heads, n_kv_heads, head_dim
+        self.pre_attn_norm = RMSNorm(shape.width)
+        self.q_proj = nnx.Linear(shape.width, n_heads * head_dim, **kw)
+        self.kv_proj = nnx.Linear(shape.width, 2 * n_kv_heads * head_dim, **kw)
+        self.o_proj = nnx.Linear(n_heads * head_dim, shape.width, **kw)
+        self.pre_ffw_norm = RMSNorm(shape.width)
+        self.mlp = GatedMLP(shape.width, shape.mlp_dim, dtype=dtype, rngs=rngs)
+
+    def qkv(self, x, positions):
+        """(B, L, W) -> q (B, L, H, D), k and v (B, L, K, D); RoPE applied to q and k."""
+        b, n, _ = x.shape
+        h = self.pre_attn_norm(x)
+        q = self.q_proj(h).reshape(b, n, self.n_heads, self.head_dim)
+        kv = self.kv_proj(h).reshape(b, n, 2, self.n_kv_heads, self.head_dim)
+        k, v = kv[:, :, 0], kv[:, :, 1]
+        return apply_rope(q, positions), apply_rope(k, positions), v
+
+    def finish(self, x, attn_out):
+        """Residual after the shared attention, then the gated MLP block."""
+        x = x + self.o_proj(attn_out.reshape(*attn_out.shape[:2], -1)).astype(x.dtype)
+        return x + self.mlp(self.pre_ffw_norm(x)).astype(x.dtype)
+
+
+def attention(q, k, v, mask):
+    """Grouped/multi-query attention with a boolean mask, softmax in float32.
+
+    Args:
+        q: (B, Lq, H, D); k, v: (B, Lk, K, D) with H divisible by K.
+        mask: (B, Lq, Lk) bool.
+
+    Returns:
+        (B, Lq, H, D) in q's dtype.
+    """
+    b, lq, h, d = q.shape
+    kh = k.shape[2]
+    qg = q.reshape(b, lq, kh, h // kh, d)
+    logits = jnp.einsum("bqkgd,bskd->bkgqs", qg, k, preferred_element_type=f32)
+    logits = logits * (d**-0.5)
+    logits = jnp.where(mask[:, None, None], logits, jnp.finfo(f32).min)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    out = jnp.einsum("bkgqs,bskd->bqkgd", probs, v)
+    return out.reshape(b, lq, h, d)
+
+
+class DualLayer(nnx.Module):
+    """One backbone layer: prefix-expert and action-expert weights sharing one attention."""
+
+    def __init__(
+        self,
+        prefix: ExpertShape,
+        suffix: ExpertShape,
+        n_heads,
+        n_kv_heads,
+        head_dim,
+        *,
+        dtype,
+        rngs,
+    ):
+        self.prefix = ExpertLayer(prefix, n_heads, n_kv_heads, head_dim, dtype=dtype, rngs=rngs)
+        self.suffix = ExpertLayer(suffix, n_heads, n_kv_heads, head_dim, dtype=dtype, rngs=rngs)
+
+    def __call__(self, xp, xs, pos_p, pos_s, mask, cache):
+        """Runs the layer on the prefix and/or suffix streams.
+
+        Args:
+            xp: (B, Lp, Wp) prefix stream or None.
+            xs: (B, Ls, Ws) suffix stream or None.
+            pos_p, pos_s: (B, Lp) / (B, Ls) positions (None with their stream).
+            mask: (B, Lq, Lk) bool, queries = [prefix; suffix] present streams, keys = cached
+                prefix (if ``cache``) followed by the present streams.
+            cache: ``(k, v)`` of the prefix, each (B, Lp, K, D), or None.
+
+        Returns:
+            ``(xp, xs, (k, v))`` with the keys/values of the present streams (B, L, K, D).
+        """
+        qs, ks, vs = [], [], []
+        if xp is not None:
+            q, k, v = self.prefix.qkv(xp, pos_p)
+            qs.append(q), ks.append(k), vs.append(v)
+        if xs is not None:
+            q, k, v = self.suffix.qkv(xs, pos_s)
+            qs.append(q), ks.append(k.astype(qs[0].dtype)), vs.append(v.astype(qs[0].dtype))
+        q = jnp.concatenate(qs, axis=1)
+        k_new = jnp.concatenate(ks, axis=1)
+        v_new = jnp.concatenate(vs, axis=1)
+        if cache is not None:
+            k = jnp.concatenate([cache[0].astype(k_new.dtype), k_new], axis=1)
+            v = jnp.concatenate([cache[1].astype(v_new.dtype), v_new], axis=1)
+        else:
+            k, v = k_new, v_new
+        out = attention(q, k, v, mask)
+        lp = 0 if xp is None else xp.shape[1]
+        if xp is not None:
+            xp = self.prefix.finish(xp, out[:, :lp])
+        if xs is not None:
+            xs = self.suffix.finish(xs, out[:, lp:])
+        return xp, xs, (k_new, v_new)
+
+
+class DualBackbone(nnx.Module):
+    """The two-expert Gemma-style decoder (PaliGemma + action expert)."""
+
+    def __init__(
+        self,
+        prefix: ExpertShape,
+        suffix: ExpertShape,
+        depth,
+        n_heads,
+        n_kv_heads,
+        head_dim,
+        *,
+        dtype,
+        remat: bool,
+        rngs,
+    ):
+        if n_heads % n_kv_heads:
+            raise ValueError(f"n_heads={n_heads} must be a multiple of n_kv_heads={n_kv_heads}")
+        if head_dim % 2:
+            raise ValueError(f"head_dim must be even for rotary positions, got {head_dim}")
+        self.layers = nnx.List(
+            [
+                DualLayer(prefix, suffix, n_heads, n_kv_heads, head_dim, dtype=dtype, rngs=rngs)
+                for _ in range(depth)
+            ]
+        )
+        self.prefix_norm = RMSNorm(prefix.width)
+        self.suffix_norm = RMSNorm(suffix.width)
+        self.remat = remat
+
+    def __call__(self, xp, xs, pos_p, pos_s, mask, kv_cache=None):
+        """Runs all layers.
+
+        Args:
+            xp, xs, pos_p, pos_s, mask: as :meth:`DualLayer.__call__`.
+            kv_cache: per-layer prefix ``(k, v)`` stacked as (depth, B, Lp, K, D) arrays, or None.
+
+        Returns:
+            ``(xp, xs, kv)``: final-normed streams (None where absent) and the per-layer keys and
+            values of the present streams, stacked (depth, B, L, K, D).
+        """
+        call = lambda layer, *a: layer(*a)
+        if self.remat:
+            call = nnx.remat(call)
+        ks, vs = [], []
+        for i, layer in enumerate(self.layers):
+            cache = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
+            xp, xs, (k, v) = call(layer, xp, xs, pos_p, pos_s, mask, cache)
+            ks.append(k), vs.append(v)
+        xp = None if xp is None else self.prefix_norm(xp)
+        xs = None if xs is None else self.suffix_norm(xs)
+        return xp, xs, (jnp.stack(ks), jnp.stack(vs))
+
+
+# --------------------------------------------------------------------------------------------
+# SigLIP-style ViT
+# --------------------------------------------------------------------------------------------
+
+
+class ViTBlock(nnx.Module):
+    """Pre-LN transformer block (LayerNorm, multi-head self-attention, GELU MLP, biases)."""
+
+    def __init__(self, width: int, mlp_dim: int, n_heads: int, *, dtype, rngs: nnx.Rngs):
+        if width % n_heads:
+            raise ValueError(f"ViT width {width} must be divisible by its heads {n_heads}")
+        self.n_heads = n_heads
+        self.ln1 = nnx.LayerNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
+        self.qkv = nnx.Linear(width, 3 * width, dtype=dtype, rngs=rngs)
+        self.out = nnx.Linear(width, width, dtype=dtype, rngs=rngs)
+        self.ln2 = nnx.LayerNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
+        self.fc1 = nnx.Linear(width, mlp_dim, dtype=dtype, rngs=rngs)
+        self.fc2 = nnx.Linear(mlp_dim, width, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x):
+        b, n, w = x.shape
+        qkv = self.qkv(self.ln1(x)).reshape(b, n, 3, self.n_heads, w // self.n_heads)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        full = jnp.ones((b, n, n), bool)
+        x = x + self.out(attention(q, k, v, full).reshape(b, n, w))
+        return x + self.fc2(jax.nn.gelu(self.fc1(self.ln2(x)), approximate=True))
+
+
+class ViT(nnx.Module):
+    """SigLIP-style image encoder: patch embedding, learned positions, pre-LN blocks, final LN.
+
+    Images in [0, 1] are mapped to [-1, 1] (SigLIP's input range) inside.
+    """
+
+    def __init__(self, image_hw, patch, width, depth, mlp_dim, n_heads, *, dtype, remat, rngs):
+        if image_hw[0] % patch or image_hw[1] % patch:
+            raise ValueError(f"image_hw {image_hw} must be divisible by the ViT patch {patch}")
+        self.patch_embed = nnx.Conv(
+            3,
+            width,
+            (patch, patch),
+            strides=(patch, patch),
+            padding="VALID",
+            dtype=dtype,
+            rngs=rngs,
+        )
+        n_tok = (image_hw[0] // patch) * (image_hw[1] // patch)
+        self.pos_embed = nnx.Param(
+            jax.random.normal(rngs.params(), (n_tok, width), f32) * (1.0 / math.sqrt(width))
+        )
+        self.blocks = nnx.List(
+            [ViTBlock(width, mlp_dim, n_heads, dtype=dtype, rngs=rngs) for _ in range(depth)]
+        )
+        self.norm = nnx.LayerNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
+        self.remat = remat
+
+    def __call__(self, images):
+        """(B, H, W, 3) in [0, 1] -> (B, n_patches, width) tokens."""
+        x = self.patch_embed(images * 2.0 - 1.0)
+        x = x.reshape(x.shape[0], -1, x.shape[-1])
+        x = x + self.pos_embed[...].astype(x.dtype)
+        call = lambda blk, h: blk(h)
+        if self.remat:
+            call = nnx.remat(call)
+        for blk in self.blocks:
+            x = call(blk, x)
+        return self.norm(x)
+
+
+# --------------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Pi0Config(base.PolicyConfig):
+    """pi0-style policy: ViT + acoustic ResNet tokens -> two-expert Gemma -> flow matching."""
+
+    name = "pi0"
+
+    optimizer: base.OptimizerPreset = base.OPTIMIZER_PRESETS["pi0"]
+    """Paper table: AdamW 2.5e-5, wd 1e-2, 1k warm-up, cosine decay to 2.5e-6 over 30k, clip 1."""
+    n_obs_steps: int = 1
+    """Observation history (paper table: 1)."""
+    horizon: int = 50
+    """Action chunk H_pi (paper: 50)."""
+    n_action_steps: int = 50
+    """Actions executed per inference (paper table: 50)."""
+    image_norm: str = "identity"
+    """Visual normalization (paper table: identity; the ViT maps [0, 1] to [-1, 1] itself)."""
+    state_norm: str = "mean_std"
+    """State normalization (paper table: mean/std)."""
+    action_norm: str = "mean_std"
+    """Action normalization (paper table: mean/std)."""
+    dtype: str = "bfloat16"
+    """Compute dtype (paper: bf16 mixed precision; parameters stay float32)."""
+    remat: bool = True
+    """Gradient checkpointing of every ViT and backbone layer (nnx.remat)."""
+    max_state_dim: int = 32
+    """State is zero-padded to this size."""
+    max_action_dim: int = 32
+    """Actions are zero-padded to this size."""
+    vit_patch: int = 14
+    """ViT patch size, pixels (SigLIP So400m/14)."""
+    vit_width: int = 1152
+    """ViT width."""
+    vit_depth: int = 27
+    """ViT layers."""
+    vit_mlp_dim: int = 4304
+    """ViT MLP hidden size."""
+    vit_heads: int = 16
+    """ViT attention heads."""
+    resnet_width: int = 64
+    """Acoustic ResNet-18 stem width (64 = torchvision)."""
+    resnet_norm: str = "group"
+    """Norm of the randomly initialised acoustic ResNets."""
+    width: int = 2048
+    """Prefix expert (PaliGemma Gemma-2B) width."""
+    mlp_dim: int = 16_384
+    """Prefix expert gated-MLP hidden size."""
+    expert_width: int = 1024
+    """Action expert (Gemma-300M) width."""
+    expert_mlp_dim: int = 4096
+    """Action expert gated-MLP hidden size."""
+    depth: int = 18
+    """Backbone layers (shared by both experts)."""
+    n_heads: int = 8
+    """Query heads (both experts)."""
+    n_kv_heads: int = 1
+    """Key/value heads (1 = multi-query attention)."""
+    head_dim: int = 256
+    """Attention head size."""
+    n_inference_steps: int = 10
+    """Euler steps of the flow ODE at inference."""
+    time_beta: tuple[float, float] = (1.5, 1.0)
+    """Beta(alpha, beta) of the training flow time (then x 0.999 + 0.001)."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.d_state > self.max_state_dim:
+            raise ValueError(f"d_state {self.d_state} exceeds max_state_dim {self.max_state_dim}")
+        if self.d_action > self.max_action_dim:
+            raise ValueError(
+                f"d_action {self.d_action} exceeds max_action_dim {self.max_action_dim}"
+            )
+        for f in ("image_hw",):
+            hw = getattr(self, f)
+            if hw[0] % self.vit_patch or hw[1] % self.vit_patch:
+                raise ValueError(f"{f} {hw} must be divisible by vit_patch {self.vit_patch}")
+        if self.n_heads % self.n_kv_heads:
+            raise ValueError(
+                f"n_heads {self.n_heads} not a multiple of n_kv_heads {self.n_kv_heads}"
+            )
+        if self.head_dim % 2 or self.expert_width % 2:
+            raise ValueError("head_dim and expert_width must be even")
+        if self.resnet_norm not in ("bn", "group", "frozen_bn"):
+            raise base.unknown("resnet_norm", self.resnet_norm, ("bn", "group", "frozen_bn"))
+        if self.n_inference_steps < 1:
+            raise ValueError(f"n_inference_steps must be >= 1, got {self.n_inference_steps}")
+
+    @classmethod
+    def presets(cls) -> dict[str, dict[str, Any]]:
+        """paper (pretrained shapes), quick (CPU laptop), tiny (tests), ci (smallest)."""
+        small = dict(
+            image_hw=(32, 32),
+            map_hw=(64, 64),
+            spec_hw=(32, 32),
+            dtype="float32",
+            remat=False,
+            vit_patch=8,
+            vit_width=32,
+            vit_depth=1,
+            vit_mlp_dim=64,
+            vit_heads=2,
+            resnet_width=8,
+            width=64,
+            mlp_dim=128,
+            expert_width=32,
+            expert_mlp_dim=64,
+            depth=2,
+            n_heads=4,
+            n_kv_heads=1,
+            head_dim=16,
+            horizon=8,
+            n_action_steps=8,
+        )
+        return {
+            "paper": {},
+            "quick": dict(
+                image_hw=(112, 112),
+                map_hw=(112, 112),
+                spec_hw=(112, 112),
+                dtype="float32",
+                remat=False,
+                vit_patch=16,
+                vit_width=192,
+                vit_depth=4,
+                vit_mlp_dim=768,
+                vit_heads=3,
+                resnet_width=32,
+                width=256,
+                mlp_dim=1024,
+                expert_width=128,
+                expert_mlp_dim=512,
+                depth=4,
+                n_heads=4,
+                n_kv_heads=1,
+                head_dim=64,
+            ),
+            "tiny": small,
+            "ci": dict(small, depth=1, horizon=4, n_action_steps=4),
+        }
+
+    @property
+    def prefix_len(self) -> int:
+        """Number of prefix tokens: image patches of every camera + acoustic feature tokens."""
+        n = 0
+        if self.uses("rgb"):
+            n += (
+                self.n_cams
+                * (self.image_hw[0] // self.vit_patch)
+                * (self.image_hw[1] // self.vit_patch)
+            )
+        s = encoders.ResNet18.stride
+        for k, hw in (("spatial_map", self.map_hw), ("spectrogram", self.spec_hw)):
+            if self.uses(k):
+                n += -(-hw[0] // s) * -(-hw[1] // s)
+        return n
+
+    def create(self, key: jax.Array) -> Pi0:
+        """Builds the model with parameters drawn from ``key``."""
+        return Pi0(self, nnx.Rngs(params=key))
+
+
+# --------------------------------------------------------------------------------------------
+# Model
+# --------------------------------------------------------------------------------------------
+
+
+def _pad_last(x: jax.Array, size: int) -> jax.Array:
+    """Zero-pads the last axis of ``x`` to ``size``."""
+    return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, size - x.shape[-1])])
+
+
+class AcousticTokens(nnx.Module):
+    """ResNet-18 of one acoustic modality + 1x1 conv to tokens + 2-D sinusoidal positions."""
+
+    def __init__(self, c_in: int, cfg: Pi0Config, *, rngs: nnx.Rngs):
+        dt = cfg.compute_dtype
+        self.trunk = encoders.ResNet18(
+            c_in, cfg.resnet_norm, rngs=rngs, dtype=dt, width=cfg.resnet_width
+        )
+        self.tokens = encoders.ConvTokens(self.trunk.out_channels, cfg.width, rngs=rngs, dtype=dt)
+
+    def __call__(self, x, train: bool):
+        tok, pos = self.tokens(self.trunk(x, train))
+        return tok + pos.astype(tok.dtype)[None]
+
+
+class Pi0(nnx.Module):
+    """pi0-style flow-matching policy (see the module docstring)."""
+
+    def __init__(self, cfg: Pi0Config, rngs: nnx.Rngs):
+        self.cfg = cfg
+        dt = cfg.compute_dtype
+        if cfg.uses("rgb"):
+            self.vit = ViT(
+                cfg.image_hw,
+                cfg.vit_patch,
+                cfg.vit_width,
+                cfg.vit_depth,
+                cfg.vit_mlp_dim,
+                cfg.vit_heads,
+                dtype=dt,
+                remat=cfg.remat,
+                rngs=rngs,
+            )
+            self.img_proj = nnx.Linear(cfg.vit_width, cfg.width, dtype=dt, rngs=rngs)
+        else:
+            self.vit, self.img_proj = None, None
+        acoustic = {}
+        for k in ("spatial_map", "spectrogram"):
+            if cfg.uses(k):
+                acoustic[k] = AcousticTokens(
+                    encoders.modality_channels(k, cfg.n_map_channels), cfg, rngs=rngs
+                )
+        self.acoustic = nnx.Dict(acoustic)
+        self.backbone = DualBackbone(
+            ExpertShape(cfg.width, cfg.mlp_dim),
+            ExpertShape(cfg.expert_width, cfg.expert_mlp_dim),
+            cfg.depth,
+            cfg.n_heads,
+            cfg.n_kv_heads,
+            cfg.head_dim,
+            dtype=dt,
+            remat=cfg.remat,
+            rngs=rngs,
+        )
+        ew = cfg.expert_width
+        self.state_proj = nnx.Linear(cfg.max_state_dim, ew, dtype=dt, rngs=rngs)
+        self.action_in_proj = nnx.Linear(cfg.max_action_dim, ew, dtype=dt, rngs=rngs)
+        self.action_time_mlp_in = nnx.Linear(2 * ew, ew, dtype=dt, rngs=rngs)
+        self.action_time_mlp_out = nnx.Linear(ew, ew, dtype=dt, rngs=rngs)
+        self.action_out_proj = nnx.Linear(ew, cfg.max_action_dim, dtype=dt, rngs=rngs)
+
+    # ---- token embedding ------------------------------------------------------------------
+
+    def embed_prefix(self, obs, train: bool = False):
+        """Prefix tokens (B, Lp, width), all bidirectional (ar = 0)."""
+        cfg = self.cfg
+        cfg.validate_obs(obs)
+        toks = []
+        if cfg.uses("rgb"):
+            rgb = obs["rgb"][:, -1].astype(f32)  # (B, n_cams, H, W, 3), last obs step
+            b, v = rgb.shape[:2]
+            t = self.vit(rgb.reshape(b * v, *rgb.shape[2:]))
+            t = self.img_proj(t)
+            toks.append(t.reshape(b, v * t.shape[1], t.shape[-1]))
+        for k, enc in self.acoustic.items():
+            img = encoders.as_images(k, obs[k].astype(f32))[:, -1, 0]  # (B, H, W, C)
+            toks.append(enc(img, train))
+        return jnp.concatenate([t.astype(cfg.compute_dtype) for t in toks], axis=1)
+
+    def embed_suffix(self, state, x_t, t):
+        """Suffix tokens (B, 1 + H, expert_width) and their ar flags (1 + H,).
+
+        Args:
+            state: (B, d_state) current (normalized) state.
+            x_t: (B, H, max_action_dim) noised actions.
+            t: (B,) flow time.
+        """
+        cfg = self.cfg
+        s = self.state_proj(_pad_last(state.astype(f32), cfg.max_state_dim))[:, None]
+        a = self.action_in_proj(x_t)
+        temb = time_embedding(t, cfg.expert_width).astype(a.dtype)
+        temb = jnp.broadcast_to(temb[:, None], a.shape)
+        h = self.action_time_mlp_in(jnp.concatenate([a, temb], axis=-1))
+        h = self.action_time_mlp_out(jax.nn.swish(h))
+        ar = jnp.zeros((1 + cfg.horizon,), jnp.int32).at[:2].set(1)
+        return jnp.concatenate([s.astype(h.dtype), h], axis=1), ar
+
+    def attn_mask(self, batch_size: int) -> jax.Array:
+        """The full (B, Lp + 1 + H, Lp + 1 + H) boolean block mask of training."""
+        cfg = self.cfg
+        lp = cfg.prefix_len
+        ar = jnp.zeros((lp + 1 + cfg.horizon,), jnp.int32).at[lp : lp + 2].set(1)
+        return make_attn_mask(jnp.ones((batch_size, ar.shape[0]), bool), ar)
+
+    # ---- velocity field -------------------------------------------------------------------
+
+    def velocity_full(self, obs, x_t, t, train: bool = False):
+        """v(x_t, t | obs) (B, H, max_action_dim) by one pass over prefix + suffix."""
+        cfg = self.cfg
+        xp = self.embed_prefix(obs, train)
+        xs, _ = self.embed_suffix(obs["state"][:, -1], x_t, t)
+        b, lp, ls = xp.shape[0], xp.shape[1], xs.shape[1]
+        pos = jnp.broadcast_to(jnp.arange(lp + ls), (b, lp + ls))
+        mask = self.attn_mask(b)
+        _, hs, _ = self.backbone(xp, xs, pos[:, :lp], pos[:, lp:], mask)
+        return self.action_out_proj(hs[:, -cfg.horizon :]).astype(f32)
+
+    def prefix_kv(self, obs):
+        """Runs the prefix once: per-layer keys/values, each (depth, B, Lp, K, D)."""
+        xp = self.embed_prefix(obs, train=False)
+        b, lp = xp.shape[:2]
+        pos = jnp.broadcast_to(jnp.arange(lp), (b, lp))
+        mask = jnp.ones((b, lp, lp), bool)  # the prefix is bidirectional
+        _, _, kv = self.backbone(xp, None, pos, None, mask)
+        return kv
+
+    def velocity_cached(self, kv, state, x_t, t):
+        """v(x_t, t) (B, H, max_action_dim) from cached prefix keys/values: suffix-only pass."""
+        cfg = self.cfg
+        xs, ar = self.embed_suffix(state, x_t, t)
+        b, ls = xs.shape[:2]
+        lp = kv[0].shape[2]
+        pos = jnp.broadcast_to(lp + jnp.arange(ls), (b, ls))
+        cum = jnp.cumsum(ar)
+        suffix_mask = cum[None, :] <= cum[:, None]  # (Ls, Ls)
+        mask = jnp.concatenate([jnp.ones((ls, lp), bool), suffix_mask], axis=1)
+        mask = jnp.broadcast_to(mask[None], (b, ls, lp + ls))
+        _, hs, _ = self.backbone(None, xs, None, pos, mask, kv_cache=kv)
+        return self.action_out_proj(hs[:, -cfg.horizon :]).astype(f32)
+
+    # ---- loss and sampling ----------------------------------------------------------------
+
+    def loss(self, batch, key):
+        """Flow-matching loss (paper Eq. p) -> (loss, metrics)."""
+        cfg = self.cfg
+        cfg.validate_batch(batch)
+        actions = _pad_last(batch["actions"].astype(f32), cfg.max_action_dim)
+        b = actions.shape[0]
+        k_noise, k_t = jax.random.split(key)
+        noise = jax.random.normal(k_noise, actions.shape, f32)
+        t = sample_flow_time(k_t, b, *cfg.time_beta)
+        x_t, u = flow_matching_targets(actions, noise, t)
+        v = self.velocity_full(batch["obs"], x_t.astype(cfg.compute_dtype), t, train=True)
+        err = jnp.square(v - u)[..., : cfg.d_action]  # real action dims only
+        w = (~batch["action_is_pad"]).astype(f32)[..., None]
+        loss = jnp.sum(err * w) / (jnp.sum(w) * cfg.d_action + 1e-8)
+        return loss, {"flow_mse": loss, "flow_time_mean": jnp.mean(t)}
+
+    def sample_actions(self, obs, key, use_cache: bool = True):
+        """(B, horizon, d_action) by ``n_inference_steps`` Euler steps from noise.
+
+        With ``use_cache`` (default) the prefix runs once and each step reuses its keys and
+        values; ``use_cache=False`` recomputes the whole sequence every step (reference).
+        """
+        cfg = self.cfg
+        state = obs["state"][:, -1]
+        b = state.shape[0]
+        x1 = jax.random.normal(key, (b, cfg.horizon, cfg.max_action_dim), f32)
+        if use_cache:
+            kv = self.prefix_kv(obs)
+            vel = lambda x, t: self.velocity_cached(kv, state, x.astype(cfg.compute_dtype), t)
+        else:
+            vel = lambda x, t: self.velocity_full(obs, x.astype(cfg.compute_dtype), t)
+        return euler_integrate(vel, x1, cfg.n_inference_steps)[..., : cfg.d_action]
