@@ -1,0 +1,447 @@
+"""Checkpoint -> files the robot loads with PyTorch alone.
+
+``export_run(run_dir, dest)`` (what ``python train.py --stage export`` calls) loads the latest
+checkpoint under ``run_dir/checkpoints`` and exports seed 0 with :func:`export_model`, which
+writes into ``dest``:
+
+* ``model.safetensors``: the weights of :class:`torch_modules.ExportedPolicy` under the twins'
+  names (``model.*``) plus the normalization buffers (``normalizer.*``);
+* ``config.json``: ``{"format", "policy", "config" (the policy config dict), "inputs" (name ->
+  shape at batch 1), "noise" (name -> shape), "output", "audio" (the robot front-end config),
+  "geometry" (microphone layout), "checks" (parity figures measured at export)}``;
+* ``norm_stats.json``: the normalization statistics (``{key: {mean, std, min, max}}``);
+* ``policy.pt``: a TorchScript program (``torch.jit.trace`` at batch 1) mapping raw observations
+  (+ noise) to the unnormalized action chunk; ``torch.jit.load`` needs no project code;
+* ``policy.onnx``: the same program in ONNX (opset 17), checked with onnxruntime when installed.
+
+:func:`jax_reference` is the JAX side of the parity checks: it draws the sampler's noise exactly
+as the JAX sampler does from a key, so the torch program given that noise must reproduce it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+FORMAT = "s2a2-export-1"
+EXPORTABLE = ("act", "diffusion")
+"""Policies with a torch twin (VQ-BeT and pi0 are not exported yet)."""
+
+
+def _tm():
+    from s2a2_jax.export import torch_modules
+
+    return torch_modules
+
+
+# --------------------------------------------------------------------------------------------
+# Weights: NNX model -> twin state dict
+# --------------------------------------------------------------------------------------------
+
+
+def _resolve(jmod, path: str):
+    """The JAX submodule at a torch module path (``encoders.rgb.blocks.0.c1``)."""
+    cur = jmod
+    for part in path.split(".") if path else ():
+        if part.isdigit():
+            cur = cur[int(part)]
+        else:
+            try:
+                cur = getattr(cur, part)
+            except AttributeError:
+                cur = cur[part]
+    return cur
+
+
+def _np(v) -> np.ndarray:
+    return np.asarray(v[...], np.float32)
+
+
+def _conv_norm(jcn) -> dict[str, np.ndarray]:
+    """A Flax ConvNorm -> {conv.weight, conv.bias} (BN folded) or + {bn.weight, bn.bias}."""
+    from policies.encoders import BatchNorm, FrozenBatchNorm, GroupNorm
+
+    k = _np(jcn.conv.kernel)  # HWIO
+    bn = jcn.bn
+    if isinstance(bn, GroupNorm):
+        return {
+            "conv.weight": k.transpose(3, 2, 0, 1),
+            "bn.weight": _np(bn.scale),
+            "bn.bias": _np(bn.bias),
+        }
+    if isinstance(bn, FrozenBatchNorm | BatchNorm):
+        s = _np(bn.scale) / np.sqrt(_np(bn.var) + 1e-5)
+        b = _np(bn.bias) - _np(bn.mean) * s
+        return {"conv.weight": (k * s).transpose(3, 2, 0, 1), "conv.bias": b}
+    raise ValueError(f"unsupported norm layer {type(bn).__name__}")
+
+
+def twin_state_dict(twin, jmodel, resize_mats: dict | None = None) -> dict[str, np.ndarray]:
+    """Maps the weights of an NNX policy onto its torch twin's names.
+
+    Args:
+        twin: the torch twin (``torch_modules.ACT`` / ``DiffusionPolicy``).
+        jmodel: the NNX model it mirrors.
+        resize_mats: ``{module path: (resize_y, resize_x)}`` for resizing encoders.
+
+    Returns:
+        ``{name: array}`` covering every entry of ``twin.state_dict()``.
+    """
+    import torch.nn as tnn
+
+    tm = _tm()
+    out: dict[str, np.ndarray] = {}
+    handled: list[str] = []
+    for name, mod in twin.named_modules():
+        if any(name.startswith(h + ".") for h in handled):
+            continue
+        pre = f"{name}." if name else ""
+        if isinstance(mod, tm.ConvNorm):
+            out.update({pre + k: v for k, v in _conv_norm(_resolve(jmodel, name)).items()})
+            handled.append(name)
+        elif isinstance(mod, tm.Conv1d):
+            j = _resolve(jmodel, name)
+            k = _np(j.kernel)  # (k, in, out)
+            w = k[::-1].transpose(1, 2, 0) if j.transpose else k.transpose(2, 1, 0)
+            out[pre + "conv.weight"] = np.ascontiguousarray(w)
+            out[pre + "conv.bias"] = _np(j.bias)
+            handled.append(name)
+        elif isinstance(mod, tnn.Conv2d):
+            j = _resolve(jmodel, name)
+            out[pre + "weight"] = _np(j.kernel).transpose(3, 2, 0, 1)
+            if mod.bias is not None:
+                out[pre + "bias"] = _np(j.bias)
+        elif isinstance(mod, tnn.Linear):
+            j = _resolve(jmodel, name)
+            out[pre + "weight"] = _np(j.kernel).T
+            out[pre + "bias"] = _np(j.bias)
+        elif isinstance(mod, tnn.LayerNorm | tnn.GroupNorm):
+            j = _resolve(jmodel, name)
+            out[pre + "weight"] = _np(j.scale)
+            out[pre + "bias"] = _np(j.bias)
+        else:
+            for pname, _ in mod.named_parameters(recurse=False):
+                out[pre + pname] = _np(getattr(_resolve(jmodel, name), pname))
+            if isinstance(mod, tm.KeypointEncoder | tm.VQBeTKeypointEncoder) and mod.resize:
+                ry, rx = (resize_mats or {})[name]
+                out[pre + "resize_y"], out[pre + "resize_x"] = ry, rx
+    want = twin.state_dict()
+    extra = [k for k in want if k not in out and k != "coeffs"]
+    if extra:
+        raise ValueError(f"no JAX weights mapped to twin entries {extra[:5]}")
+    out["coeffs"] = want["coeffs"].numpy() if "coeffs" in want else None
+    out = {k: v for k, v in out.items() if v is not None}
+    for k, v in out.items():
+        if tuple(v.shape) != tuple(want[k].shape):
+            raise ValueError(
+                f"{k}: JAX weight shape {v.shape} != twin shape {tuple(want[k].shape)}"
+            )
+    return {k: np.ascontiguousarray(v, np.float32) for k, v in out.items()}
+
+
+def resize_matrices(cfg) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``jax.image.resize`` (bilinear) as separable matrices for each resizing encoder."""
+    rhw = getattr(cfg, "resize_hw", None)
+    keys = cfg.obs_keys
+    if cfg.name == "vqbet":  # VQ-BeT resizes the camera images only
+        rhw, keys = cfg.encoder_hw, ("rgb",)
+    out = {}
+    if rhw is None:
+        return out
+    hw = {"rgb": cfg.image_hw, "spatial_map": cfg.map_hw, "spectrogram": cfg.spec_hw}
+    for k in keys:
+        if k == "state" or tuple(hw[k]) == tuple(rhw):
+            continue
+        h, w = hw[k]
+        ry = jax.image.resize(jnp.eye(h), (rhw[0], h), "bilinear")
+        rx = jax.image.resize(jnp.eye(w), (rhw[1], w), "bilinear")
+        out[f"encoders.{k}"] = (np.asarray(ry, np.float32), np.asarray(rx, np.float32))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# JAX reference with explicit noise
+# --------------------------------------------------------------------------------------------
+
+
+def jax_noise(cfg, batch_size: int, key: jax.Array) -> dict[str, np.ndarray]:
+    """The noise the JAX sampler draws from ``key`` (names/shapes of ``noise_shapes``)."""
+    shape = (batch_size, cfg.horizon, cfg.d_action)
+    if cfg.name == "diffusion":
+        if cfg.sampler == "ddpm":
+            keys = jax.random.split(key, cfg.num_train_timesteps + 1)
+            x_t = jax.random.normal(keys[0], shape, jnp.float32)
+            steps = jax.vmap(lambda k: jax.random.normal(k, shape, jnp.float32))(keys[1:])
+            return {"x_t": np.asarray(x_t), "step_noise": np.asarray(steps)}
+        return {"x_t": np.asarray(jax.random.normal(key, shape, jnp.float32))}
+    if cfg.name == "vqbet":  # jax.random.categorical = argmax(logits + gumbel(key, shape))
+        g_shape = (batch_size, cfg.n_query_tokens, cfg.vq_levels, cfg.vq_codes)
+        return {"gumbel": np.asarray(jax.random.gumbel(key, g_shape, jnp.float32))}
+    return {}
+
+
+def jax_reference(cfg, model, obs: dict, key: jax.Array) -> tuple[np.ndarray, dict]:
+    """JAX actions (unnormalized, (B, horizon, d_action)) for raw ``obs`` and the noise used.
+
+    Returns:
+        ``(actions, noise)`` with ``noise`` the explicit noise arrays of ``key``.
+    """
+    from policies import base
+
+    obs = {k: jnp.asarray(obs[k]) for k in cfg.obs_keys}
+    b = obs["state"].shape[0]
+
+    @jax.jit
+    def run(obs, key):
+        chunk = model.sample_actions(base.normalize_obs(cfg, obs), key)
+        return base.unnormalize_actions(cfg, chunk)
+
+    return np.asarray(run(obs, key)), jax_noise(cfg, b, key)
+
+
+# --------------------------------------------------------------------------------------------
+# Export
+# --------------------------------------------------------------------------------------------
+
+
+def _config_dict(cfg) -> dict[str, Any]:
+    from s2a2_jax import trainer
+
+    return trainer.config_to_dict(cfg)
+
+
+def _audio_config(cfg) -> tuple[dict, dict]:
+    """The robot front-end config at the policy's map/spectrogram sizes, and its geometry."""
+    from audio import arrays, frontend
+
+    ac = frontend.AudioConfig.preset("real")
+    ac = dataclasses.replace(
+        ac,
+        map_height=cfg.map_hw[0],
+        map_width=cfg.map_hw[1],
+        spec_height=cfg.spec_hw[0],
+        spec_width=cfg.spec_hw[1],
+    )
+    geo = arrays.real_layout()
+    audio = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(ac).items()}
+    geometry = {
+        "mic_pos": np.asarray(geo.mic_pos).tolist(),
+        "centers": np.asarray(geo.centers).tolist(),
+        "n_arrays": geo.n_arrays,
+        "mics_per_array": geo.mics_per_array,
+    }
+    return audio, geometry
+
+
+def build_program(cfg, model):
+    """The torch :class:`ExportedPolicy` of an NNX policy, weights loaded, in eval mode."""
+    import torch
+
+    tm = _tm()
+    cdict = _config_dict(cfg)
+    stats = cfg.norm_stats.to_dict() if cfg.norm_stats is not None else None
+    prog = tm.ExportedPolicy(cdict, stats)
+    sd = twin_state_dict(prog.model, model, resize_matrices(cfg))
+    prog.model.load_state_dict({k: torch.from_numpy(v) for k, v in sd.items()}, strict=True)
+    return prog.eval()
+
+
+def example_inputs(cfg, batch_size: int = 1, seed: int = 0):
+    """Random raw observations (numpy, ``{key: (B, T_obs, ...)}``) for tracing and checks."""
+    obs = cfg.fake_obs(batch_size, jax.random.key(seed))
+    return {k: np.asarray(v, np.float32) for k, v in obs.items()}
+
+
+def _torch_inputs(cfg, obs: dict, noise: dict):
+    import torch
+
+    tm = _tm()
+    keys = [k for k in tm.OBS_KEY_ORDER if k in cfg.obs_keys]
+    names = list(tm.noise_shapes(_config_dict(cfg), 1))
+    return tuple(torch.from_numpy(np.asarray(obs[k], np.float32)) for k in keys) + tuple(
+        torch.from_numpy(np.asarray(noise[n], np.float32)) for n in names
+    )
+
+
+def torch_actions(program, cfg, obs: dict, noise: dict) -> np.ndarray:
+    """Runs a torch program (twin or loaded ``policy.pt``) on numpy obs and noise."""
+    import torch
+
+    with torch.no_grad():
+        return program(*_torch_inputs(cfg, obs, noise)).numpy()
+
+
+def export_model(
+    cfg, model, dest: str | os.PathLike, *, onnx: bool = True, check: bool = True
+) -> Path:
+    """Writes the export files (see the module docstring) for one NNX policy into ``dest``.
+
+    Args:
+        cfg: the policy config (with its normalization statistics).
+        model: the NNX model.
+        dest: output folder (created; files are written to a temporary folder first and moved).
+        onnx: also write ``policy.onnx`` (skipped with a note in config.json if it fails).
+        check: measure torch-vs-JAX parity on random inputs and store it in config.json.
+
+    Returns:
+        ``dest`` as a Path.
+    """
+    import torch
+    from safetensors.numpy import save_file
+
+    if cfg.name not in EXPORTABLE:
+        raise ValueError(f"cannot export policy {cfg.name!r}: exportable {list(EXPORTABLE)}")
+    tm = _tm()
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=dest.parent))
+    prog = build_program(cfg, model)
+    cdict = _config_dict(cfg)
+    obs = example_inputs(cfg, 1)
+    noise = jax_noise(cfg, 1, jax.random.key(1))
+    inputs = _torch_inputs(cfg, obs, noise)
+    keys = [k for k in tm.OBS_KEY_ORDER if k in cfg.obs_keys]
+    noise_names = list(tm.noise_shapes(cdict, 1))
+    checks: dict[str, Any] = {}
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        traced = torch.jit.trace(prog, inputs, check_trace=False)
+        ref_t = prog(*inputs).numpy()
+    extra = {"config.json": json.dumps(cdict)}
+    torch.jit.save(traced, str(tmp / "policy.pt"), _extra_files=extra)
+    save_file(
+        {k: v.contiguous().numpy() for k, v in prog.state_dict().items()}, tmp / "model.safetensors"
+    )
+    if check:
+        ref_j, _ = jax_reference(cfg, model, obs, jax.random.key(1))
+        checks["torch_vs_jax_max_abs"] = float(np.max(np.abs(ref_t - ref_j)))
+    onnx_note: dict[str, Any] = {"written": False}
+    if onnx:
+        onnx_note = _export_onnx(prog, inputs, keys + noise_names, ref_t, tmp / "policy.onnx")
+    audio, geometry = _audio_config(cfg)
+    meta = {
+        "format": FORMAT,
+        "policy": cfg.name,
+        "config": cdict,
+        "inputs": {k: list(obs[k].shape) for k in keys},
+        "noise": {n: list(noise[n].shape) for n in noise_names},
+        "output": [1, cfg.horizon, cfg.d_action],
+        "batch_size": 1,
+        "audio": audio,
+        "geometry": geometry,
+        "onnx": onnx_note,
+        "checks": checks,
+    }
+    (tmp / "config.json").write_text(json.dumps(meta, indent=1))
+    stats = cfg.norm_stats.to_dict() if cfg.norm_stats is not None else {}
+    (tmp / "norm_stats.json").write_text(json.dumps(stats, indent=1))
+    if dest.exists():
+        shutil.rmtree(dest)
+    os.replace(tmp, dest)
+    return dest
+
+
+def _export_onnx(prog, inputs, names, ref: np.ndarray, path: Path) -> dict[str, Any]:
+    """Writes ``policy.onnx`` and checks it with onnxruntime; returns a note for config.json."""
+    import torch
+
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                prog,
+                inputs,
+                str(path),
+                input_names=names,
+                output_names=["actions"],
+                opset_version=17,
+                dynamo=False,
+            )
+    except Exception as e:  # noqa: BLE001 - any exporter failure means "not expressible"
+        if path.exists():
+            path.unlink()
+        return {"written": False, "reason": f"{type(e).__name__}: {e}"[:500]}
+    note: dict[str, Any] = {"written": True, "opset": 17}
+    try:
+        import onnxruntime as ort
+    except ImportError:
+        note["checked"] = "onnxruntime not installed"
+        return note
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feed = {n: x.numpy() for n, x in zip(names, inputs, strict=True)}
+    feed = {k: v for k, v in feed.items() if k in {i.name for i in sess.get_inputs()}}
+    out = sess.run(None, feed)[0]
+    note["onnxruntime_vs_torch_max_abs"] = float(np.max(np.abs(out - ref)))
+    return note
+
+
+def export_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> Path:
+    """Exports seed 0 of the latest checkpoint under ``run_dir/checkpoints`` into ``dest``.
+
+    Raises:
+        FileNotFoundError: no checkpoint there.
+        ValueError: the checkpoint's policy has no torch twin (names the exportable ones).
+    """
+    from s2a2_jax import trainer
+
+    run_dir = Path(run_dir)
+    ckpt = trainer.load_checkpoint(
+        run_dir / "checkpoints" if (run_dir / "checkpoints").is_dir() else run_dir
+    )
+    name = ckpt.config.get("policy")
+    if name not in EXPORTABLE:
+        raise ValueError(
+            f"cannot export the checkpoint in {run_dir}: its policy is {name!r}, exportable "
+            f"policies are {list(EXPORTABLE)}"
+        )
+    try:
+        cfg = trainer.config_from_dict(ckpt.config)
+    except (TypeError, ValueError) as e:
+        raise ValueError(
+            f"the checkpoint's stored config does not match a {name!r} config of this version "
+            f"(another policy type?): {e}"
+        ) from e
+    if cfg.norm_stats is None and ckpt.norm_stats is not None:
+        cfg = cfg.with_norm_stats(ckpt.norm_stats)
+    _check_weights(cfg, ckpt.model_state["params"], name)
+    model = trainer.restore_model(ckpt, seed_index=0, cfg=cfg)
+    return export_model(cfg, model, dest)
+
+
+def _flat_shapes(tree, prefix=()) -> dict[str, tuple[int, ...]]:
+    if isinstance(tree, dict):
+        out = {}
+        for k, v in tree.items():
+            out.update(_flat_shapes(v, (*prefix, str(k))))
+        return out
+    return {".".join(prefix): tuple(np.shape(tree))}
+
+
+def _check_weights(cfg, params: dict, name: str) -> None:
+    """Raises ValueError unless the checkpoint's parameters are those of ``cfg``'s model."""
+    from flax import nnx
+
+    abstract = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
+    _, want_params, _ = nnx.split(abstract, nnx.Param, ...)
+    want = _flat_shapes(nnx.to_pure_dict(want_params))
+    got = _flat_shapes(params)
+    missing = sorted(set(want) - set(got))
+    unexpected = sorted(set(got) - set(want))
+    bad = [k for k in set(want) & set(got) if got[k][-len(want[k]) :] != want[k] or not want[k]]
+    bad = [k for k in bad if want[k]]
+    if missing or unexpected or bad:
+        raise ValueError(
+            f"the checkpoint's weights do not match a {name!r} model of its stored config "
+            f"(another policy type or architecture?): missing {missing[:4]}, unexpected "
+            f"{unexpected[:4]}, wrong shapes {sorted(bad)[:4]}"
+        )
