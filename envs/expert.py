@@ -94,7 +94,7 @@ class ExpertConfig:
     """Descend to the grasp height."""
     grasp_s: float = 0.6
     """Close the fingers (and let them squeeze) while holding still."""
-    lift_s: float = 1.4
+    lift_s: float = 1.6
     """Lift the object."""
     shake_s: float = 1.6
     """Exploratory: shake the lifted object and listen."""
@@ -104,10 +104,10 @@ class ExpertConfig:
     """Exploratory: open the fingers on the table."""
     rise_s: float = 0.6
     """Exploratory: move up from the put-back object."""
-    carry_s: float = 3.0
+    carry_s: float = 3.6
     """Carry the object to above the target box."""
     lower_s: float = 0.3
-    """Lower the object into the box opening."""
+    """Settle above the box opening (moves only if ``release_z_m`` differs from ``lift_z_m``)."""
     release_s: float = 0.5
     """Open the fingers above the box floor."""
     retreat_s: float = 1.0
@@ -122,7 +122,7 @@ class ExpertConfig:
     """Fingertip height while lifting, shaking and carrying: the held cube's bottom about 3 cm
     above the box walls (low and slow lifts keep the object from slipping in the fingers)."""
     release_z_m: float = scene.TABLE_Z_M + scene.BOX_WALL_HEIGHT_M + 0.05
-    """Fingertip height at release (same as carrying: the cube drops about 3 cm into the box)."""
+    """Fingertip height at release (as carried: the cube drops about 3 cm into the box)."""
     place_clearance_m: float = 0.003
     """Put-back: how far above its resting height the object is let go."""
     shake_amplitude_m: float = 0.015

@@ -13,7 +13,11 @@ import pytest
 import envs
 from envs import expert, scene
 
-_PENDING = pytest.mark.skip(reason="MJX episode check pending (see the closing report)")
+_MJX_GRASP = pytest.mark.skip(
+    reason="MJX physics of the envs scene drops or ejects the grasped cube in about half of the "
+    "episodes on CPU (finger pads suddenly pushed open during lift/carry; MuJoCo C holds it); "
+    "the expert is checked on MuJoCo C physics below until envs/ fixes the grasp"
+)
 
 N_STEPS = {"localization": 330, "identification": 330, "li": 330, "exploratory": 640}
 
@@ -83,6 +87,109 @@ def test_decisions_and_speed_limits(explo):
     assert 0 <= float(a[7]) <= scene.FINGER_MAX_M
 
 
+def _run_on_mujoco_c(env, ex, act, key, n_steps):
+    """One episode: the JAX expert (``ex.act``) driving MuJoCo C's physics of the same model.
+
+    The env's reset state is copied into MuJoCo C; per control step the expert sees the same
+    observation and info the MJX env would give (object poses, exploratory emission rule) and
+    the episode ends as ``envs.tasks`` defines it. Returns (success, steps, phases, first, target,
+    source_active per step, phase per step).
+    """
+    import mujoco
+
+    from envs.base import State
+
+    s = jax.jit(env.reset)(key)
+    info = jax.device_get(s.info)
+    m, ids = env.mj_model, env.ids
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(s.data.qpos)
+    d.ctrl[:] = np.asarray(s.data.ctrl)
+    mujoco.mj_forward(m, d)
+    es = ex.init(s, jax.random.fold_in(key, 1))
+    first, target, tbox = int(es.obj), int(info["target_object"]), int(info["target_box"])
+    box = np.asarray(info["box_pos"])
+    prev = np.stack([d.xpos[b] for b in ids.obj_body])
+    active = not env.spec.exploratory
+    phases, actives = [], []
+    for t in range(n_steps):
+        pos = np.stack([d.xpos[b] for b in ids.obj_body])
+        obs = np.r_[d.site_xpos[ids.ee_site], d.xquat[ids.hand_body], d.qpos[list(ids.finger_qpos)]]
+        inf = dict(info, object_pos=pos.astype(np.float32), source_active=np.asarray(active))
+        inf["object_quat"] = np.stack([d.xquat[b] for b in ids.obj_body]).astype(np.float32)
+        st = State(None, {"state": obs.astype(np.float32)}, 0.0, 0.0, {}, inf)
+        phases.append(int(es.phase))
+        actives.append(bool(active))
+        es, a = act(es, st)
+        d.ctrl[:] = np.asarray(a)
+        for _ in range(env.n_substeps):
+            mujoco.mj_step(m, d)
+        pos = np.stack([d.xpos[b] for b in ids.obj_body])
+        speed = np.linalg.norm(pos - prev, axis=-1) / env.ctrl_dt
+        prev = pos
+        active = bool(speed[target] > env.config.explore_speed_threshold_m_s) or not (
+            env.spec.exploratory
+        )
+        rel = pos[:, None, :] - box[None]
+        inside = np.all(np.abs(rel[..., :2]) < scene.BOX_INNER_HALF_M, -1)
+        inside &= rel[..., 2] < scene.OBJECT_HALF_SIZE_M + 0.01
+        inside &= (speed < env.config.rest_speed_m_s)[:, None]
+        if inside.any():
+            return bool(inside[target, tbox]), t + 1, phases, first, target, actives
+    return False, n_steps, phases, first, target, actives
+
+
+def _phase_names(phases):
+    seen = [p for j, p in enumerate(phases) if j == 0 or p != phases[j - 1]]
+    return [expert.PHASE_NAMES[p] for p in seen]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["localization", "identification", "li"])
+def test_expert_succeeds_on_mujoco_c(task):
+    env = envs.make(task)
+    ex = expert.make_expert(env)
+    act = jax.jit(ex.act)
+    for i in range(2):
+        ok, n, phases, *_ = _run_on_mujoco_c(env, ex, act, jax.random.key(100 + i), 700)
+        names = _phase_names(phases)
+        assert ok, f"{task} episode {i} failed after {n} steps; phases {names}"
+        assert names[:4] == ["approach", "descend", "grasp", "lift"]
+        assert "carry" in names and "shake" not in names and "place" not in names
+
+
+@pytest.mark.slow
+def test_exploratory_both_branches_on_mujoco_c(explo):
+    env, ex = explo
+    act = jax.jit(ex.act)
+    keys = jax.random.split(jax.random.key(5), 32)
+
+    @jax.jit
+    @jax.vmap
+    def branch(k):
+        s = env.reset(k)
+        return ex.init(s, jax.random.fold_in(k, 1)).obj == s.info["target_object"]
+
+    b = np.asarray(branch(keys))
+    for want_sounding in (True, False):
+        key = keys[int(np.argmax(b == want_sounding))]
+        ok, n, phases, first, target, actives = _run_on_mujoco_c(env, ex, act, key, 700)
+        names = _phase_names(phases)
+        assert (first == target) == want_sounding
+        assert ok, f"exploratory (first sounding={want_sounding}) failed at {n}: {names}"
+        ph, actives = np.asarray(phases), np.asarray(actives)
+        if want_sounding:
+            assert names.count("shake") == 1 and "place" not in names
+            assert actives[ph == expert.SHAKE].any()  # it heard the shaken object
+        else:
+            assert names.count("shake") == 2 and names.count("place") == 1
+            assert names.index("place") < names.index("carry")
+            first_shake = (ph == expert.SHAKE) & (
+                np.arange(len(ph)) < np.argmax(ph == expert.PLACE)
+            )
+            assert not actives[first_shake].any()  # the first object really was silent
+
+
 def _check_episode(o, i, task, n_steps):
     assert o["actions"].shape[1:] == (n_steps, 9)
     assert o["phase"].shape[1:] == (n_steps,)
@@ -107,7 +214,7 @@ def _check_episode(o, i, task, n_steps):
     return [expert.PHASE_NAMES[p] for p in seen]
 
 
-@_PENDING
+@_MJX_GRASP
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["localization", "identification", "li"])
 def test_expert_succeeds(task):
@@ -122,7 +229,7 @@ def test_expert_succeeds(task):
         assert np.all(o["target_box"] == o["sound_id"][:, 0])
 
 
-@_PENDING
+@_MJX_GRASP
 @pytest.mark.slow
 def test_exploratory_both_branches(explo):
     env, ex = explo
