@@ -75,7 +75,9 @@ def policy_obs(cfg, obs: dict) -> dict:
     return out
 
 
-def make_rollout(pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None):
+def make_rollout(
+    pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None, record_latents: bool = False
+):
     """A pure function ``(graphdef, params, rest, keys) -> outputs`` rolling out episodes.
 
     Args:
@@ -85,6 +87,10 @@ def make_rollout(pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None
         n_video: how many episodes (the first ones) keep their frames for a video.
         policy_step: optional override ``(obs, t, key) -> action (B, 9)`` in world units
             (for example a replay of expert actions); the model arguments are then ignored.
+        record_latents: also return, per step, the model's latent features
+            (``model.latents(obs_history, key) -> {"intermediate": (B, D1), "final": (B, D2)}``,
+            each averaged over its sequence axis, as the paper's Appendix B defines them) and
+            whether the policy re-planned at that step.
 
     Returns:
         The function; jit it (``graphdef`` static) or call :func:`evaluate`.
@@ -126,6 +132,16 @@ def make_rollout(pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None
                     "rgb": obs["rgb"][:n_video],
                     "spatial_map": obs["spatial_map"][:n_video],
                 }
+            if record_latents:
+                lat = model.latents(ws.obs_hist, key)
+                frames["latent_intermediate"] = lat["intermediate"]
+                frames["latent_final"] = lat["final"]
+                idx = getattr(ws, "idx", None)
+                replanned = (
+                    jnp.ones((n,), bool) if idx is None else jnp.broadcast_to(idx == 1, (n,))
+                )
+                frames["replanned"] = replanned
+                frames["alive"] = ~(done & ~first)
             return (ps, ws, done, success, t_done), frames
 
         init = (
@@ -159,6 +175,7 @@ def evaluate(
     n_video: int = 0,
     policy_step=None,
     compiled=None,
+    record_latents: bool = False,
 ) -> EvalResult:
     """Evaluates a policy on ``n_episodes`` environments in parallel.
 
@@ -173,6 +190,8 @@ def evaluate(
         policy_step: see :func:`make_rollout`.
         compiled: a ``jax.jit`` of :func:`make_rollout` with the same arguments, to reuse its
             compilation across calls (the trainer's periodic evaluation does).
+        record_latents: see :func:`make_rollout`; the result's ``latents`` then holds
+            ``intermediate`` (T, N, D1), ``final`` (T, N, D2), ``replanned`` and ``alive`` (T, N).
 
     Returns:
         An :class:`EvalResult`.
@@ -182,7 +201,8 @@ def evaluate(
     graphdef, params, rest = model_state
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes))
     fn = compiled or jax.jit(
-        make_rollout(pipeline, cfg, n_steps, n_video, policy_step), static_argnums=0
+        make_rollout(pipeline, cfg, n_steps, n_video, policy_step, record_latents),
+        static_argnums=0,
     )
     out = jax.device_get(fn(graphdef, params, rest, keys))
     success = np.asarray(out["success"], bool)
@@ -197,9 +217,18 @@ def evaluate(
         }
         for i in range(n_episodes)
     ]
-    frames = None
+    frames = latents = None
     if n_video:
-        frames = {k_: np.swapaxes(np.asarray(v), 0, 1) for k_, v in out["frames"].items()}
+        frames = {
+            k_: np.swapaxes(np.asarray(out["frames"][k_]), 0, 1) for k_ in ("rgb", "spatial_map")
+        }
+    if record_latents:
+        latents = {
+            "intermediate": np.asarray(out["frames"]["latent_intermediate"]),
+            "final": np.asarray(out["frames"]["latent_final"]),
+            "replanned": np.asarray(out["frames"]["replanned"]),
+            "alive": np.asarray(out["frames"]["alive"]),
+        }
     return EvalResult(
         success=success,
         steps_to_done=np.asarray(out["steps_to_done"]),
@@ -207,4 +236,5 @@ def evaluate(
         ci95=wilson_interval(k, n_episodes),
         records=records,
         frames=frames,
+        latents=latents,
     )
