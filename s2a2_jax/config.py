@@ -165,7 +165,7 @@ def _build_presets() -> None:
         steps=4,
         batch_size=2,
         episodes=2,
-        episode_steps=60,
+        episode_steps=360,
         image_size=32,
         collect_batch=2,
         eval_episodes=2,
