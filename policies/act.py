@@ -36,6 +36,8 @@ from policies.encoders import (
     Linear,
     ResNet18,
     as_images,
+    init_normal,
+    init_uniform,
     load_torchvision_resnet18,
     modality_channels,
     sinusoidal_1d,
@@ -69,7 +71,7 @@ def dropout(x, rate: float, keys: KeySeq | None):
 def _xavier(rngs, d_in, d_out, dtype):
     lin = Linear(d_in, d_out, rngs=rngs, dtype=dtype)
     bound = math.sqrt(6.0 / (d_in + d_out))
-    lin.kernel[...] = jax.random.uniform(rngs.params(), (d_in, d_out), jnp.float32, -bound, bound)
+    lin.kernel[...] = init_uniform(rngs.params(), (d_in, d_out), -bound, bound)
     return lin
 
 
@@ -309,7 +311,7 @@ class ACT(nnx.Module):
         self.token_proj = nnx.Dict(proj)
         self.state_proj = Linear(cfg.d_state, d, rngs=rngs, dtype=dt)
         self.latent_proj = Linear(cfg.latent_dim, d, rngs=rngs, dtype=dt)
-        self.pos_1d = nnx.Param(jax.random.normal(rngs.params(), (2, d), jnp.float32))
+        self.pos_1d = nnx.Param(init_normal(rngs.params(), (2, d)))
         layer = lambda: EncoderLayer(
             d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout, rngs=rngs, dtype=dt
         )
@@ -321,10 +323,10 @@ class ACT(nnx.Module):
             ]
         )
         self.dec_norm = LayerNorm(d)
-        self.query_pos = nnx.Param(jax.random.normal(rngs.params(), (cfg.horizon, d), jnp.float32))
+        self.query_pos = nnx.Param(init_normal(rngs.params(), (cfg.horizon, d)))
         self.action_head = Linear(d, cfg.d_action, rngs=rngs, dtype=dt)
         if cfg.use_vae:
-            self.vae_cls = nnx.Param(jax.random.normal(rngs.params(), (1, d), jnp.float32))
+            self.vae_cls = nnx.Param(init_normal(rngs.params(), (1, d)))
             self.vae_state_proj = Linear(cfg.d_state, d, rngs=rngs, dtype=dt)
             self.vae_action_proj = Linear(cfg.d_action, d, rngs=rngs, dtype=dt)
             self.vae_layers = nnx.List([layer() for _ in range(cfg.n_vae_encoder_layers)])

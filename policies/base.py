@@ -98,6 +98,14 @@ DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 _EPS = 1e-8
 
 
+def _host_rng(key):
+    """A numpy Generator seeded from a concrete key's bits, or None while tracing."""
+    try:
+        return np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
+    except jax.errors.TracerArrayConversionError:
+        return None
+
+
 def unknown(kind: str, value: Any, valid) -> ValueError:
     """A ValueError naming the bad value, the valid choices and the closest match."""
     valid = list(valid)
@@ -491,27 +499,41 @@ class PolicyConfig:
     # ---- fake inputs and validation -------------------------------------------------------
 
     def fake_obs(self, batch_size: int, key: jax.Array) -> dict[str, jax.Array]:
-        """Random observations of the right structure (visual in [0, 1], state ~ N(0, 1))."""
+        """Random observations of the right structure (visual in [0, 1], state ~ N(0, 1)).
+
+        Drawn on the host from the key's bits when the key is concrete (fast on CPU), with
+        jax.random while tracing.
+        """
         shapes = self.obs_shapes(batch_size)
-        keys = jax.random.split(key, len(shapes))
+        rng = _host_rng(key)
+        keys = jax.random.split(key, len(shapes)) if rng is None else [None] * len(shapes)
         obs = {}
         for k, (name, shape) in zip(keys, shapes.items(), strict=True):
-            if name == "state":
+            if rng is not None:
+                x = rng.standard_normal(shape) if name == "state" else rng.uniform(size=shape)
+                obs[name] = jnp.asarray(x, jnp.float32)
+            elif name == "state":
                 obs[name] = jax.random.normal(k, shape, jnp.float32)
             else:
                 obs[name] = jax.random.uniform(k, shape, jnp.float32)
         return obs
 
     def fake_batch(self, batch_size: int, key: jax.Array) -> dict[str, Any]:
-        """A random training batch: obs, actions (B, horizon, d_action), action_is_pad."""
+        """A random training batch: obs, actions (B, horizon, d_action) in [-1, 1] and
+        action_is_pad (B, horizon) with up to horizon/4 padded final steps."""
         k_obs, k_act, k_pad = jax.random.split(key, 3)
-        n_pad = jax.random.randint(k_pad, (batch_size, 1), 0, max(1, self.horizon // 4))
+        rng = _host_rng(k_act)
+        shape = (batch_size, self.horizon, self.d_action)
+        if rng is None:
+            actions = jnp.clip(jax.random.normal(k_act, shape), -1, 1)
+            n_pad = jax.random.randint(k_pad, (batch_size, 1), 0, max(1, self.horizon // 4))
+        else:
+            actions = jnp.asarray(np.clip(rng.standard_normal(shape), -1, 1), jnp.float32)
+            n_pad = rng.integers(0, max(1, self.horizon // 4), (batch_size, 1))
         is_pad = jnp.arange(self.horizon)[None, :] >= (self.horizon - n_pad)
         return {
             "obs": self.fake_obs(batch_size, k_obs),
-            "actions": jnp.clip(
-                jax.random.normal(k_act, (batch_size, self.horizon, self.d_action)), -1, 1
-            ),
+            "actions": actions,
             "action_is_pad": is_pad,
         }
 

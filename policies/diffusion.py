@@ -36,6 +36,7 @@ from policies.encoders import (
     ResNet18,
     SpatialSoftmax,
     as_images,
+    init_uniform,
     modality_channels,
 )
 
@@ -75,18 +76,21 @@ def ddpm_sample(
     shape: tuple[int, ...],
     betas: np.ndarray,
     clip: float | None = 1.0,
+    prediction: str = "epsilon",
 ) -> jax.Array:
-    """Ancestral DDPM sampling (diffusers' DDPMScheduler, epsilon prediction, fixed_small).
+    """Ancestral DDPM sampling (diffusers' DDPMScheduler, fixed_small variance).
 
     Noise: ``keys = jax.random.split(key, T + 1)``; ``x_T = normal(keys[0], shape)``; the step at
     t (T-1 down to 0) adds ``sigma_t * normal(keys[T - t], shape)`` when t > 0.
 
     Args:
-        eps_fn: ``(x (shape), t (B,) int32) -> predicted noise (shape)``.
+        eps_fn: ``(x (shape), t (B,) int32) -> predicted noise (shape)`` (or the predicted x0
+            when ``prediction == "sample"``).
         key: PRNG key.
         shape: sample shape, leading axis B.
         betas: (T,) beta schedule.
         clip: clip the predicted x0 to [-clip, clip] (None: no clipping).
+        prediction: ``"epsilon"`` (the paper) or ``"sample"``.
 
     Returns:
         x_0 of ``shape`` (float32).
@@ -108,8 +112,8 @@ def ddpm_sample(
     def step(x, inp):
         t, k = inp
         sa, s1a, cx0, cxt, sig = (c[t] for c in consts)
-        eps = eps_fn(x, jnp.full((shape[0],), t, jnp.int32)).astype(jnp.float32)
-        x0 = (x - s1a * eps) / sa
+        out = eps_fn(x, jnp.full((shape[0],), t, jnp.int32)).astype(jnp.float32)
+        x0 = out if prediction == "sample" else (x - s1a * out) / sa
         if clip is not None:
             x0 = jnp.clip(x0, -clip, clip)
         x = cx0 * x0 + cxt * x + sig * jax.random.normal(k, shape, jnp.float32)
@@ -127,7 +131,13 @@ def ddim_timesteps(num_train: int, num_inference: int) -> np.ndarray:
 
 
 def ddim_sample(
-    eps_fn, key, shape, betas: np.ndarray, num_inference: int, clip: float | None = 1.0
+    eps_fn,
+    key,
+    shape,
+    betas: np.ndarray,
+    num_inference: int,
+    clip: float | None = 1.0,
+    prediction: str = "epsilon",
 ) -> jax.Array:
     """Deterministic DDIM sampling (eta = 0, ``set_alpha_to_one``): from ``x_T ~ normal(key)``,
     ``x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps`` at each of the DDIM timesteps."""
@@ -143,8 +153,11 @@ def ddim_sample(
 
     def step(x, i):
         t = jnp.asarray(ts, jnp.int32)[i]
-        eps = eps_fn(x, jnp.full((shape[0],), t, jnp.int32)).astype(jnp.float32)
-        x0 = (x - s1a[i] * eps) / sa[i]
+        out = eps_fn(x, jnp.full((shape[0],), t, jnp.int32)).astype(jnp.float32)
+        if prediction == "sample":
+            x0, eps = out, (x - sa[i] * out) / s1a[i]
+        else:
+            x0, eps = (x - s1a[i] * out) / sa[i], out
         if clip is not None:
             x0 = jnp.clip(x0, -clip, clip)
         return sap[i] * x0 + s1ap[i] * eps, None
@@ -167,12 +180,8 @@ class Conv1d(nnx.Module):
 
     def __init__(self, c_in, c_out, k, stride=1, padding=None, *, rngs, dtype, transpose=False):
         bound = 1.0 / math.sqrt(c_in * k)
-        self.kernel = nnx.Param(
-            jax.random.uniform(rngs.params(), (k, c_in, c_out), jnp.float32, -bound, bound)
-        )
-        self.bias = nnx.Param(
-            jax.random.uniform(rngs.params(), (c_out,), jnp.float32, -bound, bound)
-        )
+        self.kernel = nnx.Param(init_uniform(rngs.params(), (k, c_in, c_out), -bound, bound))
+        self.bias = nnx.Param(init_uniform(rngs.params(), (c_out,), -bound, bound))
         self.stride = stride
         self.padding = k // 2 if padding is None else padding
         self.transpose = transpose
@@ -345,12 +354,16 @@ class DiffusionConfig(PolicyConfig):
     """Sampling steps (None: num_train_timesteps; DDIM only may use fewer)."""
     mask_loss: bool = False
     """Exclude padded action steps from the loss (paper/LeRobot: no)."""
+    prediction_type: str = "epsilon"
+    """What the U-Net predicts: epsilon (the paper) or sample (x0; learns faster, for tests)."""
 
     def __post_init__(self):
         object.__setattr__(self, "exec_start", self.n_obs_steps - 1)
         super().__post_init__()
         if self.beta_schedule not in BETA_SCHEDULES:
             raise unknown("beta schedule", self.beta_schedule, BETA_SCHEDULES)
+        if self.prediction_type not in ("epsilon", "sample"):
+            raise unknown("prediction_type", self.prediction_type, ("epsilon", "sample"))
         if self.sampler not in SAMPLERS:
             raise unknown("sampler", self.sampler, SAMPLERS)
         n_inf = self.num_inference_steps
@@ -368,10 +381,11 @@ class DiffusionConfig(PolicyConfig):
         opt = OPTIMIZER_PRESETS["diffusion"]
         return {
             "paper": {},
+            # The spatial softmax needs a feature map of at least 2 x 2: inputs >= 64 pixels.
             "tiny": dict(
-                image_hw=(32, 32),
-                map_hw=(32, 32),
-                spec_hw=(32, 32),
+                image_hw=(64, 64),
+                map_hw=(64, 64),
+                spec_hw=(64, 64),
                 resize_hw=None,
                 backbone_width=8,
                 n_keypoints=8,
@@ -394,10 +408,10 @@ class DiffusionConfig(PolicyConfig):
                 step_embed_dim=64,
                 optimizer=dataclasses.replace(opt, lr=3e-4, warmup_steps=100, batch_size=16),
             ),
-            "ci": dict(
+            "ci": dict(  # RGB keypoints are degenerate at 16 px (1 x 1 map): smoke tests only
                 image_hw=(16, 16),
-                map_hw=(16, 16),
-                spec_hw=(16, 16),
+                map_hw=(64, 64),
+                spec_hw=(64, 64),
                 resize_hw=None,
                 backbone_width=4,
                 n_keypoints=4,
@@ -487,7 +501,7 @@ class DiffusionPolicy(nnx.Module):
         return jnp.concatenate(feats, axis=-1).reshape(b, -1)
 
     def loss(self, batch, key):
-        """Epsilon-prediction MSE; ``(loss, {"mse"})``."""
+        """Epsilon- (or x0-) prediction MSE; ``(loss, {"mse"})``."""
         cfg = self.cfg
         cfg.validate_batch(batch)
         x0 = batch["actions"].astype(jnp.float32)
@@ -499,7 +513,7 @@ class DiffusionPolicy(nnx.Module):
         abar = jnp.asarray(alphas_cumprod(cfg.betas), jnp.float32)[t][:, None, None]
         xt = jnp.sqrt(abar) * x0 + jnp.sqrt(1.0 - abar) * eps
         pred = self.unet(xt, t, cond)
-        err = jnp.square(pred - eps)
+        err = jnp.square(pred - (x0 if cfg.prediction_type == "sample" else eps))
         if cfg.mask_loss:
             err = err * (~batch["action_is_pad"].astype(bool))[..., None]
         loss = err.mean()
@@ -515,5 +529,7 @@ class DiffusionPolicy(nnx.Module):
         shape = (b, cfg.horizon, cfg.d_action)
         if cfg.sampler == "ddim":
             n = cfg.num_inference_steps or cfg.num_train_timesteps
-            return ddim_sample(eps_fn, key, shape, cfg.betas, n, cfg.clip_sample)
-        return ddpm_sample(eps_fn, key, shape, cfg.betas, cfg.clip_sample)
+            return ddim_sample(
+                eps_fn, key, shape, cfg.betas, n, cfg.clip_sample, cfg.prediction_type
+            )
+        return ddpm_sample(eps_fn, key, shape, cfg.betas, cfg.clip_sample, cfg.prediction_type)

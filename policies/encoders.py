@@ -25,16 +25,37 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from policies.base import Buffer, unknown
+from policies.base import Buffer, _host_rng, unknown
 
 NORMS = ("frozen_bn", "bn", "group")
 _BN_EPS = 1e-5
 
 
+def init_normal(key, shape, std=1.0) -> jax.Array:
+    """N(0, std^2) float32 parameters drawn from ``key``.
+
+    Parameters are drawn on the host (numpy, seeded from the key's bits) when the key is
+    concrete: eager JAX initialisation of a ResNet-18 dispatches hundreds of small programs and
+    takes tens of seconds on CPU. Same key, same parameters.
+    """
+    rng = _host_rng(key)
+    if rng is None:
+        return jax.random.normal(key, shape, jnp.float32) * std
+    return jnp.asarray(rng.standard_normal(shape, np.float32) * np.float32(std))
+
+
+def init_uniform(key, shape, lo, hi) -> jax.Array:
+    """U(lo, hi) float32 parameters drawn from ``key`` (host-side like :func:`init_normal`)."""
+    rng = _host_rng(key)
+    if rng is None:
+        return jax.random.uniform(key, shape, jnp.float32, lo, hi)
+    return jnp.asarray(rng.uniform(lo, hi, shape).astype(np.float32))
+
+
 def _kaiming_fan_out(key, shape):
     """torchvision's conv init: kaiming normal, fan_out, relu gain (HWIO kernel)."""
     kh, kw, _, cout = shape
-    return jax.random.normal(key, shape, jnp.float32) * math.sqrt(2.0 / (kh * kw * cout))
+    return init_normal(key, shape, math.sqrt(2.0 / (kh * kw * cout)))
 
 
 class Conv2d(nnx.Module):
@@ -331,13 +352,9 @@ class Linear(nnx.Module):
 
     def __init__(self, d_in, d_out, *, rngs, bias=True, dtype=jnp.float32):
         bound = 1.0 / math.sqrt(d_in)
-        self.kernel = nnx.Param(
-            jax.random.uniform(rngs.params(), (d_in, d_out), jnp.float32, -bound, bound)
-        )
+        self.kernel = nnx.Param(init_uniform(rngs.params(), (d_in, d_out), -bound, bound))
         self.bias = (
-            nnx.Param(jax.random.uniform(rngs.params(), (d_out,), jnp.float32, -bound, bound))
-            if bias
-            else None
+            nnx.Param(init_uniform(rngs.params(), (d_out,), -bound, bound)) if bias else None
         )
         self.dtype = dtype
 
