@@ -354,6 +354,20 @@ def test_resume_continues_exactly(tmp_path):
     again = T.Trainer(cfg, run_dir=run2, **kw).fit(CountingStream(data), 4, resume=True)
     assert_trees_close(again.state, full.state, atol=1e-6)
 
+    # 3) a factory ``start_step -> iterator`` (like data.Sampler.iterate) is called at the
+    # resume step
+    run4, calls = tmp_path / "factory", []
+
+    def factory(start, stop_at=None):
+        calls.append(start)
+        return _interrupting(data[start:], stop_at) if stop_at else iter(data[start:])
+
+    with pytest.raises(Interrupt):
+        T.Trainer(cfg, run_dir=run4, **kw).fit(lambda s: factory(s, stop_at=3), 4)
+    again = T.Trainer(cfg, run_dir=run4, **kw).fit(factory, 4, resume=True)
+    assert calls == [0, 2]
+    assert_trees_close(again.state, full.state, atol=1e-6)
+
     # metrics history has one line per step logged, none duplicated by the resume
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in lines if r["kind"] == "train"]
