@@ -93,6 +93,8 @@ class RunConfig:
     """Fetch and log training metrics every this many steps."""
     resume: bool = False
     """Continue the run in run_name from its latest checkpoint."""
+    overwrite: bool = False
+    """Start the run in run_name afresh, deleting its checkpoints (else a finished run is kept)."""
     video_episodes: int = 2
     """Evaluation episodes written to the run's video (0 to skip)."""
     export_dir: str = ""

@@ -135,6 +135,21 @@ def stage_train(cfg: RunConfig):
 
     from s2a2_jax import data, trainer
 
+    out = run_dir(cfg)
+    ckpt_dir = out / "checkpoints"
+    if not cfg.resume and not cfg.overwrite and ckpt_dir.is_dir():
+        done = _latest_step(ckpt_dir)
+        if done is not None and done >= cfg.steps:
+            _console().print(
+                f"[yellow]train[/] {out} already holds a checkpoint at step {done} >= --steps "
+                f"{cfg.steps}: keeping it (--overwrite retrains, --resume --steps N continues)"
+            )
+            return None
+        if done is not None:
+            raise ValueError(
+                f"{ckpt_dir} holds an unfinished run (step {done} of {cfg.steps}): pass --resume "
+                "to continue it or --overwrite to start again"
+            )
     root = data.dataset_dir(cfg.data_dir, cfg.task, cfg.image_size)
     ds = data.Dataset(root, task=cfg.task, image_size=cfg.image_size)
     pcfg = policy_config(cfg, ds.stats)
@@ -148,7 +163,6 @@ def stage_train(cfg: RunConfig):
         seed=cfg.seed,
         exec_start=pcfg.exec_start,
     )
-    out = run_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / "run_config.json", dataclasses.asdict(cfg))
     evaluator = None
@@ -175,6 +189,7 @@ def stage_train(cfg: RunConfig):
         eval_every=cfg.eval_every,
         eval_fn=eval_fn,
         lr_scale=cfg.lr_scale,
+        overwrite=cfg.overwrite,
     )
     _console().print(
         f"[bold]train[/] {cfg.policy} ({cfg.policy_preset}) / {cfg.condition} on {cfg.task}: "
@@ -188,6 +203,11 @@ def stage_train(cfg: RunConfig):
 
 
 # ---------------------------------------------------------------------------------- eval
+
+
+def _latest_step(ckpt_dir: Path) -> int | None:
+    steps = [int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit()]
+    return max(steps) if steps else None
 
 
 def stage_eval(cfg: RunConfig) -> dict:
@@ -395,7 +415,8 @@ def run(cfg: RunConfig) -> dict:
         stage_times["collect"] = time.perf_counter() - t
     if cfg.stage in ("train", "all"):
         t = time.perf_counter()
-        out["train_steps"] = stage_train(cfg).step
+        result = stage_train(cfg)
+        out["train_steps"] = result.step if result is not None else cfg.steps
         stage_times["train"] = time.perf_counter() - t
     if cfg.stage in ("eval", "all"):
         t = time.perf_counter()
