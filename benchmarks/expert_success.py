@@ -62,13 +62,22 @@ def _c_replay(env, key, actions: np.ndarray) -> tuple[bool, float]:
     return False, time.perf_counter() - t0
 
 
-def run_task(task: str, episodes: int, batch: int, mode: str, n_steps: int, seed: int, n_c: int):
+def run_task(
+    task: str,
+    episodes: int,
+    batch: int,
+    mode: str,
+    n_steps: int,
+    seed: int,
+    n_c: int,
+    overrides: dict | None = None,
+):
     import jax
 
     import envs
     from envs import expert
 
-    env = envs.make(task)
+    env = envs.make(task, **(overrides or {}))
     root = jax.random.key(seed)
     keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(np.arange(episodes))
     outs, times, compile_s = [], [], None
@@ -161,6 +170,15 @@ def main(argv=None):
     p.add_argument("--n-steps", type=int, default=700, help="control steps per episode")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--c-replays", type=int, default=8, help="episodes replayed by MuJoCo C")
+    p.add_argument(
+        "--iterations",
+        type=int,
+        default=None,
+        help="override the env's constraint-solver iterations (TaskConfig.iterations)",
+    )
+    p.add_argument(
+        "--ls-iterations", type=int, default=None, help="override TaskConfig.ls_iterations"
+    )
     args = p.parse_args(argv)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     for t in tasks:
@@ -174,9 +192,17 @@ def main(argv=None):
     if mode == "auto":
         mode = "map" if jax.default_backend() == "cpu" else "vmap"
 
+    overrides = {}
+    if args.iterations is not None:
+        overrides["iterations"] = args.iterations
+    if args.ls_iterations is not None:
+        overrides["ls_iterations"] = args.ls_iterations
     results = []
     for t in tasks:
-        r = run_task(t, args.episodes, batch, mode, args.n_steps, args.seed, args.c_replays)
+        r = run_task(
+            t, args.episodes, batch, mode, args.n_steps, args.seed, args.c_replays, overrides
+        )
+        r["env_overrides"] = overrides
         results.append(r)
         print(
             f"{t}: success {r['success_rate']:.3f}, failed phases {r['failed_phases']}", flush=True
@@ -221,7 +247,10 @@ def main(argv=None):
         ],
         rows,
     )
-    write_json("expert_success", {"args": vars(args), "device": device_info(), "results": results})
+    name = "expert_success" + (
+        "" if not overrides else f"_it{args.iterations}_ls{args.ls_iterations}"
+    )
+    write_json(name, {"args": vars(args), "device": device_info(), "results": results})
 
 
 if __name__ == "__main__":

@@ -323,7 +323,7 @@ class Expert:
             (xyz(box_xy, cfg.lift_z_m), sy),  # carry
             (xyz(box_xy, cfg.release_z_m), sy),  # lower
             (sp, sy),  # release
-            (xyz(sp[:2], cfg.lift_z_m), sy),  # retreat
+            (xyz(sp[:2], sp[2] + cfg.hover_m), sy),  # retreat
             (sp, sy),  # done
         ]
         pos = jnp.stack([g[0] for g in goals])[es.phase]

@@ -5,6 +5,8 @@ the slow ones run complete MJX episodes on the CPU (one compiled rollout per tas
 over a few keys) and require every episode to succeed.
 """
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,13 +15,17 @@ import pytest
 import envs
 from envs import expert, scene
 
-_MJX_GRASP = pytest.mark.skip(
-    reason="MJX physics of the envs scene drops or ejects the grasped cube in about half of the "
-    "episodes on CPU (finger pads suddenly pushed open during lift/carry; MuJoCo C holds it); "
-    "the expert is checked on MuJoCo C physics below until envs/ fixes the grasp"
+_MJX_GRASP = pytest.mark.skipif(
+    os.environ.get("S2A2_MJX_EXPERT_TESTS") != "1",
+    reason="MJX episodes need the env's solver at iterations=30, ls_iterations=20 (the default 5/8 "
+    "drops or ejects the grasped cube in about half of the episodes) and 2-3 min of CPU compile "
+    "per task, beyond this file's CI share; set S2A2_MJX_EXPERT_TESTS=1 to run them. The expert "
+    "is checked on MuJoCo C physics of the same model below.",
 )
+#: Env overrides for MJX expert episodes (see _MJX_GRASP).
+MJX_SOLVER = {"iterations": 30, "ls_iterations": 20}
 
-N_STEPS = {"localization": 330, "identification": 330, "li": 330, "exploratory": 640}
+N_STEPS = {"localization": 330, "identification": 330, "li": 330, "exploratory": 700}
 
 
 @pytest.fixture(scope="module")
@@ -218,7 +224,7 @@ def _check_episode(o, i, task, n_steps):
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["localization", "identification", "li"])
 def test_expert_succeeds(task):
-    env = envs.make(task)
+    env = envs.make(task, **MJX_SOLVER)
     keys = jax.random.split(jax.random.key(11), 2)
     o = jax.device_get(expert.batch_rollout(env, keys, n_steps=N_STEPS[task], batch="map"))
     for i in range(len(keys)):
@@ -231,8 +237,9 @@ def test_expert_succeeds(task):
 
 @_MJX_GRASP
 @pytest.mark.slow
-def test_exploratory_both_branches(explo):
-    env, ex = explo
+def test_exploratory_both_branches():
+    env = envs.make("exploratory", **MJX_SOLVER)
+    ex = expert.make_expert(env)
     keys = jax.random.split(jax.random.key(5), 32)
 
     @jax.jit
