@@ -1,0 +1,243 @@
+"""Training steps/s and inference latency of the policies, with XLA FLOPs and utilization.
+
+For each policy and input condition at a preset (``paper`` on the GPU): one jitted AdamW/Adam
+training step ``(params, opt_state, rest, batch, key) -> (params, opt_state, rest, loss)`` with
+the parameters and optimizer state donated, and one jitted ``sample_actions`` (a chunk; for
+Diffusion the full 100-step DDPM loop). The model FLOPs per call come from XLA's cost analysis of
+the compiled program; utilization = FLOPs / median time / the device's dense peak for the dtype
+(H100 SXM: 989 TFLOP/s bf16, 495 TFLOP/s TF32; unknown devices: not reported).
+
+Reference (DESIGN.md): LeRobot 0.6.1's ACT at the paper's config (two 224 x 224 cameras, chunk
+100, fp32, baseline inputs) on one H100, eager: 75.6 ms per training step at batch 64 and 12.5 ms
+per inferred chunk at batch 8; the target is 3x faster (<= 25 ms, <= 4 ms). Ratios are printed
+for ACT when the device is an H100 and the preset is ``paper``.
+
+Usage::
+
+    python benchmarks/policy_step.py                                  # CPU: tiny preset
+    python benchmarks/policy_step.py --preset paper --policies act --conditions baseline,s2a2 \\
+        --batch 8,64 --infer-batch 8 --dtype float32,bfloat16           # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import optax  # noqa: E402
+
+import policies  # noqa: E402
+from benchmarks._harness import parse_batches, print_table, time_fn, write_json  # noqa: E402
+from policies import base  # noqa: E402
+
+LEROBOT_H100_ACT = {"train_ms": {8: 45.8, 64: 75.6}, "infer_ms": {8: 12.5}}
+PEAK_TFLOPS = {  # dense, per device kind substring: (tf32/fp32 matmul, bf16)
+    "H100": (494.7, 989.4),
+    "H200": (494.7, 989.4),
+    "A100": (156.0, 312.0),
+}
+
+
+def peak_tflops(dtype: str) -> float | None:
+    kind = jax.devices()[0].device_kind
+    for k, (tf32, bf16) in PEAK_TFLOPS.items():
+        if k in kind:
+            return bf16 if dtype == "bfloat16" else tf32
+    return None
+
+
+def flops_of(compiled) -> float | None:
+    try:
+        ca = compiled.cost_analysis()
+    except Exception:  # noqa: BLE001 - some backends do not report
+        return None
+    if isinstance(ca, list | tuple):
+        ca = ca[0] if ca else {}
+    f = (ca or {}).get("flops")
+    return float(f) if f is not None and f > 0 else None
+
+
+def make_optimizer(cfg) -> optax.GradientTransformation:
+    o = cfg.optimizer
+    opt = optax.adamw if o.name == "adamw" else optax.adam
+    kw = dict(b1=o.betas[0], b2=o.betas[1], eps=o.eps)
+    if o.name == "adamw":
+        kw["weight_decay"] = o.weight_decay
+    return optax.chain(optax.clip_by_global_norm(o.grad_clip_norm), opt(o.lr, **kw))
+
+
+def bench_train(cfg, batch_size, n_repeat):
+    model = cfg.create(jax.random.key(0))
+    graphdef, params, rest = base.split(model)
+    opt = make_optimizer(cfg)
+    opt_state = opt.init(params)
+    batch = cfg.fake_batch(batch_size, jax.random.key(1))
+    grad_fn = jax.value_and_grad(base.loss_fn, argnums=1, has_aux=True)
+
+    def step(params, opt_state, rest, batch, key):
+        (loss, (_, rest)), grads = grad_fn(graphdef, params, rest, batch, key)
+        upd, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, upd), opt_state, rest, loss
+
+    jstep = jax.jit(step, donate_argnums=(0, 1, 2))
+    key = jax.random.key(2)
+    compiled = jstep.lower(params, opt_state, rest, batch, key).compile()
+    flops = flops_of(compiled)
+    state = {"p": params, "o": opt_state, "r": rest}
+
+    def run():
+        state["p"], state["o"], state["r"], loss = compiled(
+            state["p"], state["o"], state["r"], batch, key
+        )
+        return loss
+
+    t = time_fn(run, n_repeat=n_repeat, n_warmup=2)
+    n_params = base.count_params(params)
+    return t, flops, n_params
+
+
+def bench_infer(cfg, batch_size, n_repeat):
+    model = cfg.create(jax.random.key(0))
+    graphdef, params, rest = base.split(model)
+    obs = cfg.fake_obs(batch_size, jax.random.key(1))
+    f = jax.jit(lambda p, r, o, k: base.sample_fn(graphdef, p, r, o, k))
+    compiled = f.lower(params, rest, obs, jax.random.key(2)).compile()
+    flops = flops_of(compiled)
+    t = time_fn(compiled, params, rest, obs, jax.random.key(2), n_repeat=n_repeat, n_warmup=2)
+    return t, flops
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--policies", default="act,diffusion", help="comma list of policy names")
+    p.add_argument("--conditions", default="baseline,s2a2", help="comma list of conditions")
+    p.add_argument(
+        "--preset", default=None, help="config preset (default: paper on GPU, else tiny)"
+    )
+    p.add_argument(
+        "--batch",
+        "--batches",
+        dest="batch",
+        default=None,
+        help="training batch sizes (default: GPU 8,64; CPU 4)",
+    )
+    p.add_argument("--infer-batch", default=None, help="inference batch sizes (GPU 8, CPU 2)")
+    p.add_argument("--dtype", default="float32", help="comma list: float32, bfloat16")
+    p.add_argument("--n-repeat", type=int, default=None, help="timed runs (GPU 20, CPU 3)")
+    p.add_argument("--no-tf32", action="store_true", help="full-fp32 matmuls on the GPU")
+    p.add_argument("--skip-infer", action="store_true")
+    a = p.parse_args(argv)
+    gpu = jax.default_backend() == "gpu"
+    preset = a.preset or ("paper" if gpu else "tiny")
+    train_batches = parse_batches(a.batch or ("8,64" if gpu else "4"))
+    infer_batches = parse_batches(a.infer_batch or ("8" if gpu else "2"))
+    n_repeat = a.n_repeat or (20 if gpu else 3)
+    dtypes = [d for d in a.dtype.split(",") if d]
+    if not a.no_tf32:
+        jax.config.update("jax_default_matmul_precision", "tensorfloat32")
+    kind = jax.devices()[0].device_kind
+
+    rows, results = [], []
+    for name in [n for n in a.policies.split(",") if n]:
+        for cond in [c for c in a.conditions.split(",") if c]:
+            for dtype in dtypes:
+                cfg = policies.config(name, preset, cond, dtype=dtype)
+                peak = peak_tflops(dtype)
+                for b in train_batches:
+                    t, flops, n_params = bench_train(cfg, b, n_repeat)
+                    ms = t["median_s"] * 1e3
+                    util = flops / t["median_s"] / (peak * 1e12) if flops and peak else None
+                    ref = LEROBOT_H100_ACT["train_ms"].get(b) if name == "act" else None
+                    ratio = ref / ms if ref and "H100" in kind and preset == "paper" else None
+                    rows.append(
+                        [
+                            name,
+                            cond,
+                            dtype,
+                            "train",
+                            b,
+                            ms,
+                            1e3 / ms,
+                            (flops or 0) / 1e12,
+                            util or 0.0,
+                            ratio or 0.0,
+                        ]
+                    )
+                    results.append(
+                        dict(
+                            policy=name,
+                            condition=cond,
+                            dtype=dtype,
+                            kind="train",
+                            batch=b,
+                            n_params=n_params,
+                            flops=flops,
+                            utilization=util,
+                            lerobot_ms=ref,
+                            speedup=ratio,
+                            **t,
+                        )
+                    )
+                if a.skip_infer:
+                    continue
+                for b in infer_batches:
+                    t, flops = bench_infer(cfg, b, n_repeat)
+                    ms = t["median_s"] * 1e3
+                    per_action = ms / cfg.n_action_steps
+                    util = flops / t["median_s"] / (peak * 1e12) if flops and peak else None
+                    ref = LEROBOT_H100_ACT["infer_ms"].get(b) if name == "act" else None
+                    ratio = ref / ms if ref and "H100" in kind and preset == "paper" else None
+                    rows.append(
+                        [
+                            name,
+                            cond,
+                            dtype,
+                            "infer",
+                            b,
+                            ms,
+                            1e3 / per_action,
+                            (flops or 0) / 1e12,
+                            util or 0.0,
+                            ratio or 0.0,
+                        ]
+                    )
+                    results.append(
+                        dict(
+                            policy=name,
+                            condition=cond,
+                            dtype=dtype,
+                            kind="infer",
+                            batch=b,
+                            ms_per_executed_action=per_action,
+                            flops=flops,
+                            utilization=util,
+                            lerobot_ms=ref,
+                            speedup=ratio,
+                            **t,
+                        )
+                    )
+    print_table(
+        f"policy_step (preset {preset})",
+        [
+            "policy",
+            "condition",
+            "dtype",
+            "what",
+            "batch",
+            "median ms",
+            "steps|actions /s",
+            "TFLOP/call",
+            "util",
+            "x LeRobot",
+        ],
+        rows,
+    )
+    write_json("policy_step", {"preset": preset, "tf32": not a.no_tf32, "results": results})
+
+
+if __name__ == "__main__":
+    main()
