@@ -111,7 +111,11 @@ def run_task(
     steps = cat["success_step"][succ]
     fails = collections.Counter(expert.PHASE_NAMES[p] for p in cat["fail_phase"][~succ])
     branch = cat["first_object"] == cat["target_object"]
-    run_s = float(np.median(times)) if times else compile_s
+    if not times:  # a single batch: time a second (compiled) run of it
+        t0 = time.perf_counter()
+        jax.block_until_ready(expert.batch_rollout(env, keys[:batch], n_steps=n_steps, batch=mode))
+        times.append(time.perf_counter() - t0)
+    run_s = float(np.median(times))
     # MuJoCo C replays of the first n_c episodes' actions.
     c_ok, c_s = [], []
     for i in range(min(n_c, episodes)):
