@@ -5,7 +5,9 @@ training step ``(params, opt_state, rest, batch, key) -> (params, opt_state, res
 the parameters and optimizer state donated, and one jitted ``sample_actions`` (a chunk; for
 Diffusion the full 100-step DDPM loop). The model FLOPs per call come from XLA's cost analysis of
 the compiled program; utilization = FLOPs / median time / the device's dense peak for the dtype
-(H100 SXM: 989 TFLOP/s bf16, 495 TFLOP/s TF32; unknown devices: not reported).
+(H100 SXM: 989 TFLOP/s bf16, 495 TFLOP/s TF32; unknown devices: not reported). XLA counts a
+``lax.scan``/while body once, so Diffusion's sampling FLOPs (a 100-step loop) are a per-step
+figure, not per chunk. ``compile_s`` in the JSON is the first call after an explicit AOT compile.
 
 Reference (DESIGN.md): LeRobot 0.6.1's ACT at the paper's config (two 224 x 224 cameras, chunk
 100, fp32, baseline inputs) on one H100, eager: 75.6 ms per training step at batch 64 and 12.5 ms
