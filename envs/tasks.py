@@ -68,6 +68,9 @@ class TaskConfig:
     """Maximum control steps per episode (paper: 700, about 23 s)."""
     explore_speed_threshold_m_s: float = 0.0005
     """Exploratory task: the target emits while its speed exceeds this (paper: 0.5 mm/s)."""
+    explore_settle_steps: int = 3
+    """Exploratory task: no emission during the first control steps, while the objects settle
+    onto the table (MJX's soft contacts move them by some micrometres per step at first)."""
     min_object_separation_m: float = 0.12
     """Minimum centre distance of the two objects at reset (room for the open gripper)."""
     rest_speed_m_s: float = 0.02
@@ -90,6 +93,8 @@ class TaskConfig:
             raise ValueError(
                 f"explore_speed_threshold_m_s must be > 0, got {self.explore_speed_threshold_m_s}"
             )
+        if int(self.explore_settle_steps) < 0:
+            raise ValueError(f"explore_settle_steps must be >= 0, got {self.explore_settle_steps}")
         if not 0 <= self.min_object_separation_m <= 0.25:
             raise ValueError(
                 f"min_object_separation_m must be in [0, 0.25] m, got "
@@ -319,12 +324,21 @@ class S2A2Task(Env):
         Returns:
             The next State; unchanged if ``state.done`` was already 1.
         """
+        ctrl, bad_action = self._control(state, action)
+        data = self._physics(state.data, ctrl)
+        return self._finish(state, data, bad_action)
+
+    def _control(self, state: State, action: jax.Array):
+        """(clipped ctrl (9,), bad_action ()) for a position command."""
         action = jnp.asarray(action, jnp.float32)
         if action.shape != (9,):
             raise ValueError(f"action must have shape (9,), got {action.shape}")
         bad_action = ~jnp.all(jnp.isfinite(action))
         ctrl = jnp.clip(jnp.where(bad_action, state.data.ctrl, action), self._low, self._high)
-        data = self._physics(state.data, ctrl)
+        return ctrl, bad_action
+
+    def _finish(self, state: State, data, bad_action) -> State:
+        """Bookkeeping after the physics of one control step: errors, freeze, metrics, info."""
         bad_physics = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
         error = bad_action | bad_physics
         # A failed step keeps the previous state; an ended episode is frozen.
@@ -337,7 +351,9 @@ class S2A2Task(Env):
         target = info["target_object"]
         target_speed = obj_speed[target]
         if self.spec.exploratory:
-            active = target_speed > self.config.explore_speed_threshold_m_s
+            active = (target_speed > self.config.explore_speed_threshold_m_s) & (
+                info["step"] + 1 > self.config.explore_settle_steps
+            )
         else:
             active = jnp.asarray(True)
 
@@ -421,9 +437,9 @@ def rollout(env: S2A2Task, state: State, actions: jax.Array, batch: str = "vmap"
         env: the task.
         state: State with a leading batch axis B.
         actions: (B, T, 9) position commands.
-        batch: ``"vmap"`` (all environments in lock step; the fast choice on GPU) or
-            ``"map"`` (``lax.map``, one environment after the other inside the program; the
-            fast choice on CPU, where MJX under vmap is slower than sequential).
+        batch: ``"vmap"`` (all environments in lock step, one flat loop over physics steps:
+            use this on GPU and on CPU) or ``"map"`` (``lax.map`` over environments around
+            the per-environment loop; a nested loop, which XLA runs slowly on CPU).
 
     Returns:
         (final State, trajectory dict of (B, T, ...) arrays: ``obs_state``, ``ctrl``,
@@ -440,21 +456,67 @@ def rollout(env: S2A2Task, state: State, actions: jax.Array, batch: str = "vmap"
         raise ValueError(f"actions must have shape (B, T, {env.action_size}), got {actions.shape}")
     key = ("rollout", env.name, env.config, batch)
     if key not in _JIT_CACHE:
+        _JIT_CACHE[key] = jax.jit(_flat_rollout_fn(env, batch))
+    return _JIT_CACHE[key](state, actions)
 
-        def one_step(s, a):
-            s = env.step(s, a)
-            return s, _trajectory(s)
 
-        if batch == "vmap":
+def _flat_rollout_fn(env: S2A2Task, batch: str):
+    """One environment's rollout as ONE scan over physics steps.
 
-            def fn(s, acts):
-                s, traj = jax.lax.scan(jax.vmap(one_step), s, jnp.swapaxes(acts, 0, 1))
-                return s, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), traj)
+    XLA on CPU runs a loop nested in another loop (a scan over control steps around the
+    substep scan, both around MJX's solver loop) about 30x slower per physics step than a single
+    flat loop (measured here: 14 ms vs 0.5 ms). So the control bookkeeping runs inside the
+    physics loop, selected on the last substep of each control step; the result equals
+    ``env.step`` applied T times.
+    """
+    from mujoco import mjx
 
-        else:
+    n = env.n_substeps
 
-            def fn(s, acts):
-                return jax.lax.map(lambda sa: jax.lax.scan(one_step, sa[0], sa[1]), (s, acts))
+    def one(state: State, actions):
+        t = actions.shape[0]
+        sub = jnp.tile(jnp.arange(n), t)
+        acts = jnp.repeat(actions, n, axis=0)
 
-        _JIT_CACHE[key] = jax.jit(fn)
+        def body(carry, x):
+            state, data, ctrl, bad = carry
+            a, k = x
+            c_new, b_new = env._control(state, a)
+            first = k == 0
+            ctrl = jnp.where(first, c_new, ctrl)
+            bad = jnp.where(first, b_new, bad)
+            data = mjx.step(env.mjx_model, data.replace(ctrl=ctrl))
+            nxt = env._finish(state, data, bad)
+            last = k == n - 1
+            state = jax.tree_util.tree_map(lambda new, old: jnp.where(last, new, old), nxt, state)
+            data = jax.tree_util.tree_map(
+                lambda new, old: jnp.where(last, new, old), nxt.data, data
+            )
+            return (state, data, ctrl, bad), _trajectory(nxt)
+
+        init = (state, state.data, state.data.ctrl, jnp.zeros((), bool))
+        (state, _, _, _), traj = jax.lax.scan(body, init, (acts, sub))
+        traj = jax.tree_util.tree_map(lambda x: x[n - 1 :: n], traj)
+        return state, traj
+
+    if batch == "one":
+        return one
+    if batch == "vmap":
+        return jax.vmap(one)
+    return lambda s, acts: jax.lax.map(lambda sa: one(*sa), (s, acts))
+
+
+def rollout_one(env: S2A2Task, state: State, actions: jax.Array):
+    """``rollout`` for ONE environment (no batch axis): state, (T, 9) actions.
+
+    The fastest way to run a few environments on CPU is to call this once per environment:
+    MJX under vmap, and loops nested in loops, run far slower there (see benchmarks/
+    env_throughput.py). Returns (final State, trajectory dict of (T, ...) arrays).
+    """
+    actions = jnp.asarray(actions, jnp.float32)
+    if actions.ndim != 2 or actions.shape[-1] != env.action_size:
+        raise ValueError(f"actions must have shape (T, {env.action_size}), got {actions.shape}")
+    key = ("rollout_one", env.name, env.config)
+    if key not in _JIT_CACHE:
+        _JIT_CACHE[key] = jax.jit(_flat_rollout_fn(env, "one"))
     return _JIT_CACHE[key](state, actions)
