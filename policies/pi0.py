@@ -336,8 +336,11 @@ class DualBackbone(nnx.Module):
         self.suffix_norm = RMSNorm(suffix.width)
         self.remat = remat
 
-    def __call__(self, xp, xs, pos_p, pos_s, mask, kv_cache=None):
-        """Runs all layers.
+    def __call__(self, xp, xs, pos_p, pos_s, mask, kv_cache=None, train: bool = False):
+        """Runs all layers (each in ``nnx.remat`` when ``self.remat`` and ``train``).
+
+        Gradient checkpointing is for the training pass only: inference runs inside
+        ``lax.scan`` (the Euler loop), where the lifted ``nnx.remat`` must not be used.
 
         Args:
             xp, xs, pos_p, pos_s, mask: as :meth:`DualLayer.__call__`.
@@ -348,7 +351,7 @@ class DualBackbone(nnx.Module):
             values of the present streams, stacked (depth, B, L, K, D).
         """
         call = lambda layer, *a: layer(*a)
-        if self.remat:
+        if self.remat and train:
             call = nnx.remat(call)
         ks, vs = [], []
         for i, layer in enumerate(self.layers):
@@ -416,13 +419,13 @@ class ViT(nnx.Module):
         self.norm = nnx.LayerNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
         self.remat = remat
 
-    def __call__(self, images):
-        """(B, H, W, 3) in [0, 1] -> (B, n_patches, width) tokens."""
+    def __call__(self, images, train: bool = False):
+        """(B, H, W, 3) in [0, 1] -> (B, n_patches, width) tokens (remat only if ``train``)."""
         x = self.patch_embed(images * 2.0 - 1.0)
         x = x.reshape(x.shape[0], -1, x.shape[-1])
         x = x + self.pos_embed[...].astype(x.dtype)
         call = lambda blk, h: blk(h)
-        if self.remat:
+        if self.remat and train:
             call = nnx.remat(call)
         for blk in self.blocks:
             x = call(blk, x)
@@ -675,7 +678,7 @@ class Pi0(nnx.Module):
         if cfg.uses("rgb"):
             rgb = obs["rgb"][:, -1].astype(f32)  # (B, n_cams, H, W, 3), last obs step
             b, v = rgb.shape[:2]
-            t = self.vit(rgb.reshape(b * v, *rgb.shape[2:]))
+            t = self.vit(rgb.reshape(b * v, *rgb.shape[2:]), train)
             t = self.img_proj(t)
             toks.append(t.reshape(b, v * t.shape[1], t.shape[-1]))
         for k, enc in self.acoustic.items():
@@ -718,7 +721,7 @@ class Pi0(nnx.Module):
         b, lp, ls = xp.shape[0], xp.shape[1], xs.shape[1]
         pos = jnp.broadcast_to(jnp.arange(lp + ls), (b, lp + ls))
         mask = self.attn_mask(b)
-        _, hs, _ = self.backbone(xp, xs, pos[:, :lp], pos[:, lp:], mask)
+        _, hs, _ = self.backbone(xp, xs, pos[:, :lp], pos[:, lp:], mask, train=train)
         return self.action_out_proj(hs[:, -cfg.horizon :]).astype(f32)
 
     def prefix_kv(self, obs):
