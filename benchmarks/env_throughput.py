@@ -15,15 +15,19 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import envs
-from benchmarks._harness import parse_batches, print_table, time_fn, write_json
-from envs import scene, tasks
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import envs  # noqa: E402
+from benchmarks._harness import parse_batches, print_table, time_fn, write_json  # noqa: E402
+from envs import scene, tasks  # noqa: E402
 
 
 def mujoco_c_steps_per_s(env, n_ctrl: int) -> float:
