@@ -346,7 +346,10 @@ class FrontEnd:
         X = X.reshape(*lead, n, m, cfg.n_bins, cfg.n_frames)
 
         trace, feats = music.noise_projector_features(X, self._bins, cfg.num_src)
-        P = music.spectrum_from_features(trace, feats, self._steer, cfg.frequency_normalization)
+        # The steering table is tens of MB; the barrier keeps XLA from constant-folding layout
+        # changes of it at every compile (seconds each) without changing what is computed.
+        steer = jax.lax.optimization_barrier(jnp.asarray(self._steer))
+        P = music.spectrum_from_features(trace, feats, steer, cfg.frequency_normalization)
         Pbar = spatial_map.normalize_doa(
             P, cfg.doa_normalization, cfg.noise_floor_percentile, cfg.dynamic_range_db
         )  # (..., N, n_az)

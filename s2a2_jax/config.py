@@ -73,6 +73,10 @@ class RunConfig:
     """Side of the square camera images, acoustic map and spectrogram fed to the policy (px)."""
     audio_rate_hz: int = 10
     """Acoustic feature update rate in Hz (1 to 30; the paper uses 10)."""
+    solver_iterations: int = 30
+    """MJX constraint-solver iterations (the 5 of MuJoCo Playground's recipe drop grasped cubes)."""
+    solver_ls_iterations: int = 20
+    """MJX line-search iterations (Playground's recipe: 8)."""
     collect_batch: int = 8
     """Environments simulated in parallel during collection."""
     data_dir: str = "data"
@@ -108,7 +112,8 @@ class RunConfig:
         check_choice("preset", self.preset, PRESETS)
         positive = (
             "steps batch_size episodes episode_steps image_size collect_batch eval_episodes "
-            "checkpoint_every keep_checkpoints log_every n_seeds"
+            "checkpoint_every keep_checkpoints log_every n_seeds solver_iterations "
+            "solver_ls_iterations"
         ).split()
         for name in positive:
             v = getattr(self, name)
@@ -127,6 +132,11 @@ class RunConfig:
             raise ValueError(f"--image-size must be >= 16 px, got {self.image_size}")
         if not self.lr_scale > 0:
             raise ValueError(f"--lr-scale must be > 0, got {self.lr_scale}")
+
+    @property
+    def env_overrides(self) -> dict:
+        """``envs.make`` overrides of this run (the physics solver's iterations)."""
+        return {"iterations": self.solver_iterations, "ls_iterations": self.solver_ls_iterations}
 
     @property
     def name(self) -> str:

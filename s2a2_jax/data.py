@@ -610,9 +610,9 @@ def collect(
 ) -> Path:
     """Collects ``n_episodes`` successful expert demonstrations of ``task`` into ``out_dir``.
 
-    The expert (``envs.expert.rollout``) plans with privileged truth; its actions are then replayed
-    through the full :class:`~s2a2_jax.pipeline.Pipeline` (physics, both cameras, room acoustics,
-    front-end), ``batch`` episodes at a time in one jitted, vmapped program. Only successful
+    The scripted expert (``envs.expert``) plans with privileged truth and acts on the environment
+    inside the full :class:`~s2a2_jax.pipeline.Pipeline` (physics, both cameras, room acoustics,
+    front-end), ``batch`` episodes at a time in one jitted, vmapped ``lax.scan``. Only successful
     episodes are stored (``n_failed`` counts the others); an episode is stored up to the step at
     which it ended. Resumable: a killed run continues from the attempts recorded in
     ``dataset.json`` (re-running an interrupted batch rewrites the same episode folders, so
@@ -638,10 +638,6 @@ def collect(
     """
     import jax.numpy as jnp
 
-    import envs
-    from envs import expert
-    from s2a2_jax.pipeline import ObsConfig, Pipeline
-
     if n_episodes < 1 or batch < 1 or episode_steps < 1:
         raise ValueError(
             f"n_episodes, batch and episode_steps must be >= 1, got {n_episodes}, {batch}, "
@@ -654,16 +650,21 @@ def collect(
     root = Path(out_dir)
     meta = _open_or_create(root, task, image_size, seed, audio_rate_hz)
     max_attempts = max_attempts or 4 * n_episodes + 2 * batch
-    env = envs.make(task, **(env_overrides or {}))
-    pipe = Pipeline(env, obs_config=ObsConfig(image_size=image_size, audio_rate_hz=audio_rate_hz))
-
-    def one(k):
-        k_env = pipe.env_key(k)
-        traj = expert.rollout(env, k_env, n_steps=episode_steps)
-        _, rec = pipe.rollout_actions(k, traj["actions"])
-        return traj["actions"], rec
-
-    run_batch = jax.jit(jax.vmap(one))
+    cache_key = (
+        task,
+        tuple(sorted((env_overrides or {}).items())),
+        image_size,
+        audio_rate_hz,
+        episode_steps,
+        batch,
+    )
+    if cache_key in _COLLECT_CACHE:
+        run_batch = _COLLECT_CACHE[cache_key]
+    else:
+        run_batch = _build_collector(task, env_overrides, image_size, audio_rate_hz, episode_steps)
+        _COLLECT_CACHE[cache_key] = run_batch
+    for stray in (root / "episodes").glob(".tmp-*") if (root / "episodes").is_dir() else ():
+        shutil.rmtree(stray)  # an episode a killed run was writing
     bar = _progress(progress, f"collect {task}", n_episodes, len(meta["episodes"]))
     try:
         while len(meta["episodes"]) < n_episodes:
@@ -721,6 +722,52 @@ def collect(
     meta["complete"] = True
     _atomic_json(root / "dataset.json", meta)
     return root
+
+
+_COLLECT_CACHE: dict = {}
+
+
+def _build_collector(task, env_overrides, image_size, audio_rate_hz, episode_steps):
+    """The jitted, vmapped program that plays ``batch`` expert episodes through the pipeline."""
+    import jax.numpy as jnp
+
+    import envs
+    from envs import expert
+    from s2a2_jax.pipeline import ObsConfig, Pipeline
+
+    env = envs.make(task, **(env_overrides or {}))
+    pipe = Pipeline(env, obs_config=ObsConfig(image_size=image_size, audio_rate_hz=audio_rate_hz))
+
+    ex = expert.make_expert(env)
+
+    def one(k):
+        # The expert acts on the pipeline's environment state inside the same scan (physics
+        # runs once); it is seeded as ``envs.expert.rollout`` seeds it, so the episode is the
+        # one ``expert.rollout(env, pipe.env_key(k))`` would play.
+        ps = pipe.reset(k)
+        es = ex.init(ps.env, jax.random.fold_in(pipe.env_key(k), 1))
+
+        def body(carry, _):
+            ps, es = carry
+            es_new, action = ex.act(es, ps.env)
+            live = ps.env.done <= 0
+            es_new = jax.tree.map(lambda a, b: jnp.where(live, a, b), es_new, es)
+            rec = {
+                "obs": ps.obs,
+                "action": action,
+                "source_pos": ps.env.info["source_pos"],
+                "source_active": ps.env.info["source_active"],
+                "sound_id": ps.env.info["sound_id"],
+                "success": ps.env.metrics["success"],
+                "done": ps.env.done,
+            }
+            ps, _ = pipe.step(ps, action)
+            return (ps, es_new), rec
+
+        _, rec = jax.lax.scan(body, (ps, es), None, length=episode_steps)
+        return rec["action"], rec
+
+    return jax.jit(jax.vmap(one))
 
 
 def _folder_bytes(d: Path) -> int:

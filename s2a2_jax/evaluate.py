@@ -96,9 +96,11 @@ def make_rollout(
         The function; jit it (``graphdef`` static) or call :func:`evaluate`.
     """
 
-    def rollout(graphdef, params, rest, keys):
+    def rollout(graphdef, params, rest, keys, reset_keys=None):
         n = keys.shape[0]
-        rkeys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)
+        if reset_keys is None:
+            reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)
+        rkeys = reset_keys
         pkey = jax.random.fold_in(keys[0], 1)
         ps = jax.vmap(pipeline.reset)(rkeys)
         if policy_step is None:
@@ -176,6 +178,7 @@ def evaluate(
     policy_step=None,
     compiled=None,
     record_latents: bool = False,
+    reset_keys=None,
 ) -> EvalResult:
     """Evaluates a policy on ``n_episodes`` environments in parallel.
 
@@ -190,6 +193,8 @@ def evaluate(
         policy_step: see :func:`make_rollout`.
         compiled: a ``jax.jit`` of :func:`make_rollout` with the same arguments, to reuse its
             compilation across calls (the trainer's periodic evaluation does).
+        reset_keys: (n_episodes,) keys passed to ``pipeline.reset`` instead of
+            ``fold_in(fold_in(key, i), 0)`` (e.g. to replay the episodes of a dataset).
         record_latents: see :func:`make_rollout`; the result's ``latents`` then holds
             ``intermediate`` (T, N, D1), ``final`` (T, N, D2), ``replanned`` and ``alive`` (T, N).
 
@@ -204,7 +209,7 @@ def evaluate(
         make_rollout(pipeline, cfg, n_steps, n_video, policy_step, record_latents),
         static_argnums=0,
     )
-    out = jax.device_get(fn(graphdef, params, rest, keys))
+    out = jax.device_get(fn(graphdef, params, rest, keys, reset_keys))
     success = np.asarray(out["success"], bool)
     k = int(success.sum())
     records = [

@@ -48,7 +48,7 @@ def make_pipeline(cfg: RunConfig):
     import envs
     from s2a2_jax.pipeline import ObsConfig, Pipeline
 
-    env = envs.make(cfg.task)
+    env = envs.make(cfg.task, **cfg.env_overrides)
     return Pipeline(
         env, obs_config=ObsConfig(image_size=cfg.image_size, audio_rate_hz=cfg.audio_rate_hz)
     )
@@ -83,6 +83,7 @@ def stage_collect(cfg: RunConfig) -> Path:
         episode_steps=cfg.episode_steps,
         batch=cfg.collect_batch,
         audio_rate_hz=cfg.audio_rate_hz,
+        env_overrides=cfg.env_overrides,
     )
     meta = json.loads(meta_path.read_text())
     dt = time.perf_counter() - t0
