@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 FORMAT = "s2a2-export-1"
-EXPORTABLE = ("act", "diffusion")
-"""Policies with a torch twin (VQ-BeT and pi0 are not exported yet)."""
+EXPORTABLE = ("act", "diffusion", "vqbet")
+"""Policies with a torch twin (the pi0-style policy is not exported yet)."""
 
 
 def _tm():
@@ -381,7 +381,11 @@ def _export_onnx(prog, inputs, names, ref: np.ndarray, path: Path) -> dict[str, 
     feed = {n: x.numpy() for n, x in zip(names, inputs, strict=True)}
     feed = {k: v for k, v in feed.items() if k in {i.name for i in sess.get_inputs()}}
     out = sess.run(None, feed)[0]
-    note["onnxruntime_vs_torch_max_abs"] = float(np.max(np.abs(out - ref)))
+    diff = float(np.max(np.abs(out - ref)))
+    note["onnxruntime_vs_torch_max_abs"] = diff
+    if not diff <= 1e-3:  # also catches NaN
+        path.unlink()
+        note.update(written=False, reason=f"onnxruntime output differs from torch by {diff}")
     return note
 
 

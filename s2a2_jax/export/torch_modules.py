@@ -12,8 +12,10 @@ What lives here:
 * :class:`Normalizer` (mean/std, min/max, identity per key, the statistics as buffers);
 * encoders: :class:`ResNet18` (frozen BN / BN folded, or GroupNorm), :class:`SpatialSoftmax`,
   :class:`ConvTokens` with 2-D sinusoidal positions;
-* :class:`ACT` (inference: latent 0, no CVAE encoder) and :class:`DiffusionPolicy` (FiLM 1-D U-Net
-  with the DDPM or DDIM sampler taking its noise as explicit inputs);
+* :class:`ACT` (inference: latent 0, no CVAE encoder), :class:`DiffusionPolicy` (FiLM 1-D U-Net
+  with the DDPM or DDIM sampler taking its noise as explicit inputs) and :class:`VQBeT` (GPT,
+  code and offset heads, residual-VQ decoder; code sampling from explicit Gumbel noise);
+  the pi0-style policy has no twin yet;
 * :class:`ExportedPolicy`: raw observations (+ noise) -> unnormalized action chunk, the module
   that is traced into ``policy.pt`` / ``policy.onnx``;
 * execution wrappers: :class:`TemporalEnsembler` (ACT, weights ``exp(-k i)``, i = 0 the oldest
@@ -21,7 +23,9 @@ What lives here:
 
 Noise contract (so torch and JAX can be compared on the same noise): Diffusion DDPM takes
 ``x_T (B, horizon, d_action)`` and ``step_noise (T, B, horizon, d_action)`` where
-``step_noise[i]`` is added at the i-th denoising step (t = T - 1 - i); DDIM takes ``x_T`` only.
+``step_noise[i]`` is added at the i-th denoising step (t = T - 1 - i); DDIM takes ``x_T`` only;
+VQ-BeT takes ``gumbel (B, n_query_tokens, vq_levels, vq_codes)`` (codes = argmax of
+``logits / temperature + gumbel``, which is what ``jax.random.categorical`` computes).
 """
 
 from __future__ import annotations
@@ -221,12 +225,11 @@ class SpatialSoftmax(nn.Module):
         n, _, h, w = x.shape
         logits = self.proj(x).flatten(2)  # (N, K, H W)
         p = torch.softmax(logits, dim=-1)
-        gy, gx = torch.meshgrid(
-            torch.linspace(-1, 1, h, dtype=x.dtype, device=x.device),
-            torch.linspace(-1, 1, w, dtype=x.dtype, device=x.device),
-            indexing="ij",
-        )
-        grid = torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)  # (H W, 2)
+        # numpy grid: a constant in traced programs (ONNX's Range-based linspace gives NaN for
+        # a 1-pixel axis, where np/jnp.linspace(-1, 1, 1) = [-1]).
+        gx, gy = np.meshgrid(np.linspace(-1, 1, int(w)), np.linspace(-1, 1, int(h)))
+        grid = np.stack([gx.ravel(), gy.ravel()], axis=-1).astype(np.float32)  # (H W, 2)
+        grid = torch.as_tensor(grid, device=x.device).to(x.dtype)
         return p @ grid
 
 

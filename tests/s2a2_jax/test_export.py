@@ -4,7 +4,8 @@ Oracle: the JAX model itself (``model.sample_actions`` on normalized obs, unnorm
 sampler noise drawn from the same key (``convert.jax_noise``); tolerance 1e-4 in float32.
 ``policy.pt`` is loaded in a subprocess in which ``import jax`` fails. Cases (CI presets, kept
 small for time): ACT under all four conditions; Diffusion under ``s2a2`` (DDPM) and
-``baseline`` (DDIM with the resize path).
+``baseline`` (DDIM with the resize path); VQ-BeT under ``s2a2`` and ``baseline`` (with the
+camera resize). The pi0-style policy has no torch twin yet.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ CASES = {
         "baseline",
         dict(sampler="ddim", num_inference_steps=4, resize_hw=(12, 12)),
     ),
+    "vqbet-s2a2": ("vqbet", "s2a2", {}),
+    "vqbet-baseline": ("vqbet", "baseline", dict(encoder_hw=(12, 12))),
 }
 
 
@@ -115,7 +118,7 @@ def test_twin_and_program_match_jax(exported, case):
     np.testing.assert_allclose(e["pt_out"], ref, atol=TOL, rtol=0)
     assert e["pt_modules"] == []  # jax/flax/policies were never imported by the program
     if e["noise"]:  # other noise -> other actions (the noise input is really used)
-        other = {k: v + 1.0 for k, v in e["noise"].items()}
+        other = {k: np.ascontiguousarray(v[..., ::-1]) * 50.0 + 1.0 for k, v in e["noise"].items()}
         assert np.max(np.abs(convert.torch_actions(prog, cfg, e["obs"], other) - ref)) > 1e-3
 
 
@@ -135,9 +138,10 @@ def test_export_files_and_safetensors_round_trip(exported):
     np.testing.assert_allclose(out, e["ref"], atol=TOL, rtol=0)
 
 
-def test_onnx_matches_jax(exported, tmp_path):
+@pytest.mark.parametrize("case", ["act-s2a2", "diffusion-baseline", "vqbet-s2a2"])
+def test_onnx_matches_jax(exported, tmp_path, case):
     ort = pytest.importorskip("onnxruntime")
-    e = exported["act-s2a2"]
+    e = exported[case]
     cfg, model, obs, noise, ref = (e[k] for k in ("cfg", "model", "obs", "noise", "ref"))
     dest = convert.export_model(cfg, model, tmp_path / "e", onnx=True, check=False)
     meta = json.loads((dest / "config.json").read_text())
