@@ -70,7 +70,8 @@ def bench_policy(name, args, batch):
     pol.reset()
     pol.select_action(raw)
     sync = (lambda: torch.cuda.synchronize()) if args.device.startswith("cuda") else (lambda: None)
-    rep = dict(n_repeat=args.repeat, n_warmup=1, sync=False)
+    # TorchScript profiles and re-optimizes the graph over the first calls: warm up 3 times.
+    rep = dict(n_repeat=args.repeat, n_warmup=3, sync=False)
     res = {}
     if pol._frontend is not None:
         st = pol._fe_state
