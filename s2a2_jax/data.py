@@ -767,7 +767,17 @@ def _build_collector(task, env_overrides, image_size, audio_rate_hz, episode_ste
         _, rec = jax.lax.scan(body, (ps, es), None, length=episode_steps)
         return rec["action"], rec
 
-    return jax.jit(jax.vmap(one))
+    if jax.default_backend() != "cpu":
+        return jax.jit(jax.vmap(one))
+    # On the CPU, vmapped MJX runs far slower than one environment per call (measured in
+    # benchmarks/env_throughput.py), so a batch is played one episode at a time there.
+    single = jax.jit(one)
+
+    def sequential(keys):
+        outs = [single(keys[i]) for i in range(keys.shape[0])]
+        return jax.tree.map(lambda *x: jnp.stack(x), *outs)
+
+    return sequential
 
 
 def _folder_bytes(d: Path) -> int:

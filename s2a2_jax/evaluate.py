@@ -102,7 +102,20 @@ def make_rollout(
             reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)
         rkeys = reset_keys
         pkey = jax.random.fold_in(keys[0], 1)
-        ps = jax.vmap(pipeline.reset)(rkeys)
+        if n == 1:
+            # One environment: no vmap (on the CPU, vmapped MJX is much slower than a single
+            # environment); the batch axis of one is added around the pipeline instead.
+            add = lambda tree: jax.tree.map(lambda x: x[None], tree)
+            drop = lambda tree: jax.tree.map(lambda x: x[0], tree)
+            reset = lambda k: add(pipeline.reset(k[0]))
+
+            def step(ps, a):
+                ps, obs = pipeline.step(drop(ps), a[0])
+                return add(ps), add(obs)
+        else:
+            reset = jax.vmap(pipeline.reset)
+            step = jax.vmap(pipeline.step)
+        ps = reset(rkeys)
         if policy_step is None:
             from flax import nnx
 
@@ -121,7 +134,7 @@ def make_rollout(
                 a = pbase.unnormalize_actions(cfg, a)
             else:
                 a = policy_step(ps.obs, t, key)
-            ps, obs = jax.vmap(pipeline.step)(ps, a)
+            ps, obs = step(ps, a)
             env_done = ps.env.done.astype(bool)
             env_success = ps.env.metrics["success"].astype(bool)
             first = env_done & ~done
@@ -205,11 +218,40 @@ def evaluate(
         raise ValueError(f"n_episodes and n_steps must be >= 1, got {n_episodes}, {n_steps}")
     graphdef, params, rest = model_state
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes))
+    sequential = jax.default_backend() == "cpu" and n_episodes > 1 and policy_step is None
     fn = compiled or jax.jit(
-        make_rollout(pipeline, cfg, n_steps, n_video, policy_step, record_latents),
+        make_rollout(
+            pipeline,
+            cfg,
+            n_steps,
+            1 if (sequential and n_video) else n_video,
+            policy_step,
+            record_latents,
+        ),
         static_argnums=0,
     )
-    out = jax.device_get(fn(graphdef, params, rest, keys, reset_keys))
+    if not sequential:
+        out = jax.device_get(fn(graphdef, params, rest, keys, reset_keys))
+    else:
+        # On the CPU one episode per call is much faster than a vmapped batch (see make_rollout);
+        # episode i keeps its own keys, so the results do not depend on the batching.
+        outs = []
+        for i in range(n_episodes):
+            rk = None if reset_keys is None else reset_keys[i : i + 1]
+            o = jax.device_get(fn(graphdef, params, rest, keys[i : i + 1], rk))
+            if i >= n_video:
+                o["frames"] = {
+                    k_: v for k_, v in o["frames"].items() if k_ not in ("rgb", "spatial_map")
+                }
+            outs.append(o)
+        out = {
+            k_: np.concatenate([np.asarray(o[k_]) for o in outs])
+            for k_ in ("success", "done", "steps_to_done", "sound_id", "source_pos")
+        }
+        out["frames"] = {
+            k_: np.concatenate([o["frames"][k_] for o in outs if k_ in o["frames"]], axis=1)
+            for k_ in outs[0]["frames"]
+        }
     success = np.asarray(out["success"], bool)
     k = int(success.sum())
     records = [
