@@ -59,16 +59,17 @@ class RunConfig:
     """Base random seed; seed i of a multi-seed run uses seed + i."""
     n_seeds: int = 1
     """Seeds trained at once (vmapped over seeds; the paper runs 3 per cell)."""
-    steps: int = 2_000
+    steps: int = 1_500
     """Training steps."""
     batch_size: int = 8
     """Training batch size (global, split over devices)."""
     lr_scale: float = 1.0
     """Multiplier on the policy preset's learning rate (1.0 = the paper's value)."""
-    episodes: int = 16
+    episodes: int = 12
     """Expert demonstrations to collect (only successful ones enter the dataset)."""
-    episode_steps: int = 700
-    """Control steps per episode at 30 Hz (700 = about 23 s, the paper's limit)."""
+    episode_steps: int = 450
+    """Control steps per episode at 30 Hz (the paper's limit: 700, about 23 s; the expert needs
+    about 280 for localization, identification and li, up to 570 for exploratory)."""
     image_size: int = 64
     """Side of the square camera images, acoustic map and spectrogram fed to the policy (px)."""
     audio_rate_hz: int = 10
@@ -87,7 +88,7 @@ class RunConfig:
     """Run folder name under out_dir (default: <task>_<policy>_<condition>_s<seed>)."""
     eval_every: int = 0
     """Evaluate every this many training steps (0: only at the end)."""
-    eval_episodes: int = 20
+    eval_episodes: int = 10
     """Episodes evaluated in parallel (the paper evaluates 100)."""
     checkpoint_every: int = 1_000
     """Write a checkpoint every this many steps (and always at the end)."""
@@ -147,6 +148,7 @@ class RunConfig:
 def _paper(**kw) -> RunConfig:
     return RunConfig(
         preset="paper",
+        episode_steps=700,
         policy_preset="paper",
         steps=PAPER_STEPS["localization"],
         batch_size=PAPER_BATCH["act"],
