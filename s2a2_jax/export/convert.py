@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 FORMAT = "s2a2-export-1"
-EXPORTABLE = ("act", "diffusion", "vqbet")
-"""Policies with a torch twin (the pi0-style policy is not exported yet)."""
+EXPORTABLE = ("act", "diffusion", "vqbet", "pi0")
+"""Policies with a torch twin."""
 
 
 def _tm():
@@ -124,7 +124,8 @@ def twin_state_dict(twin, jmodel, resize_mats: dict | None = None) -> dict[str, 
         elif isinstance(mod, tnn.Linear):
             j = _resolve(jmodel, name)
             out[pre + "weight"] = _np(j.kernel).T
-            out[pre + "bias"] = _np(j.bias)
+            if mod.bias is not None:
+                out[pre + "bias"] = _np(j.bias)
         elif isinstance(mod, tnn.LayerNorm | tnn.GroupNorm):
             j = _resolve(jmodel, name)
             out[pre + "weight"] = _np(j.scale)
@@ -135,6 +136,8 @@ def twin_state_dict(twin, jmodel, resize_mats: dict | None = None) -> dict[str, 
             if isinstance(mod, tm.KeypointEncoder | tm.VQBeTKeypointEncoder) and mod.resize:
                 ry, rx = (resize_mats or {})[name]
                 out[pre + "resize_y"], out[pre + "resize_x"] = ry, rx
+    if isinstance(twin, tm.Pi0):
+        out["time_emb"] = pi0_time_table(jmodel.cfg)
     want = twin.state_dict()
     extra = [k for k in want if k not in out and k != "coeffs"]
     if extra:
@@ -147,6 +150,28 @@ def twin_state_dict(twin, jmodel, resize_mats: dict | None = None) -> dict[str, 
                 f"{k}: JAX weight shape {v.shape} != twin shape {tuple(want[k].shape)}"
             )
     return {k: np.ascontiguousarray(v, np.float32) for k, v in out.items()}
+
+
+def pi0_time_table(cfg) -> np.ndarray:
+    """The flow-time embeddings (n_inference_steps, expert_width) the JAX Euler loop computes.
+
+    Taken from ``policies.pi0.time_embedding`` inside a ``lax.scan`` of the same form as
+    ``euler_integrate`` (t = 1 + i dt in float32), so the twin sees JAX's own float32 values.
+    """
+    from policies import pi0
+
+    n = int(cfg.n_inference_steps)
+    dt = -1.0 / n
+
+    @jax.jit
+    def table():
+        def step(c, i):
+            t = jnp.full((1,), 1.0 + i * dt, jnp.float32)
+            return c, pi0.time_embedding(t, cfg.expert_width)[0]
+
+        return jax.lax.scan(step, 0, jnp.arange(n, dtype=jnp.float32))[1]
+
+    return np.asarray(table(), np.float32)
 
 
 def resize_matrices(cfg) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -187,6 +212,9 @@ def jax_noise(cfg, batch_size: int, key: jax.Array) -> dict[str, np.ndarray]:
     if cfg.name == "vqbet":  # jax.random.categorical = argmax(logits + gumbel(key, shape))
         g_shape = (batch_size, cfg.n_query_tokens, cfg.vq_levels, cfg.vq_codes)
         return {"gumbel": np.asarray(jax.random.gumbel(key, g_shape, jnp.float32))}
+    if cfg.name == "pi0":  # Pi0.sample_actions: x at t = 1, padded to max_action_dim
+        p_shape = (batch_size, cfg.horizon, cfg.max_action_dim)
+        return {"noise": np.asarray(jax.random.normal(key, p_shape, jnp.float32))}
     return {}
 
 
@@ -196,17 +224,20 @@ def jax_reference(cfg, model, obs: dict, key: jax.Array) -> tuple[np.ndarray, di
     Returns:
         ``(actions, noise)`` with ``noise`` the explicit noise arrays of ``key``.
     """
+    from flax import nnx
+
     from policies import base
 
     obs = {k: jnp.asarray(obs[k]) for k in cfg.obs_keys}
     b = obs["state"].shape[0]
+    graphdef, state = nnx.split(model)
 
-    @jax.jit
-    def run(obs, key):
-        chunk = model.sample_actions(base.normalize_obs(cfg, obs), key)
+    @jax.jit  # weights as arguments, not constants folded into the program
+    def run(state, obs, key):
+        chunk = nnx.merge(graphdef, state).sample_actions(base.normalize_obs(cfg, obs), key)
         return base.unnormalize_actions(cfg, chunk)
 
-    return np.asarray(run(obs, key)), jax_noise(cfg, b, key)
+    return np.asarray(run(state, obs, key)), jax_noise(cfg, b, key)
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,20 +359,7 @@ def export_model(
     onnx_note: dict[str, Any] = {"written": False}
     if onnx:
         onnx_note = _export_onnx(prog, inputs, keys + noise_names, ref_t, tmp / "policy.onnx")
-    audio, geometry = _audio_config(cfg)
-    meta = {
-        "format": FORMAT,
-        "policy": cfg.name,
-        "config": cdict,
-        "inputs": {k: list(obs[k].shape) for k in keys},
-        "noise": {n: list(noise[n].shape) for n in noise_names},
-        "output": [1, cfg.horizon, cfg.d_action],
-        "batch_size": 1,
-        "audio": audio,
-        "geometry": geometry,
-        "onnx": onnx_note,
-        "checks": checks,
-    }
+    meta = export_meta(cfg, onnx=onnx_note, checks=checks)
     (tmp / "config.json").write_text(json.dumps(meta, indent=1))
     stats = cfg.norm_stats.to_dict() if cfg.norm_stats is not None else {}
     (tmp / "norm_stats.json").write_text(json.dumps(stats, indent=1))
@@ -349,6 +367,27 @@ def export_model(
         shutil.rmtree(dest)
     os.replace(tmp, dest)
     return dest
+
+
+def export_meta(cfg, *, onnx: dict | None = None, checks: dict | None = None) -> dict[str, Any]:
+    """The ``config.json`` content of a policy config (see the module docstring), batch 1."""
+    tm = _tm()
+    cdict = _config_dict(cfg)
+    shapes = cfg.obs_shapes(1)
+    audio, geometry = _audio_config(cfg)
+    return {
+        "format": FORMAT,
+        "policy": cfg.name,
+        "config": cdict,
+        "inputs": {k: list(shapes[k]) for k in tm.OBS_KEY_ORDER if k in cfg.obs_keys},
+        "noise": {n: list(s) for n, s in tm.noise_shapes(cdict, 1).items()},
+        "output": [1, cfg.horizon, cfg.d_action],
+        "batch_size": 1,
+        "audio": audio,
+        "geometry": geometry,
+        "onnx": onnx if onnx is not None else {"written": False},
+        "checks": checks or {},
+    }
 
 
 def _export_onnx(prog, inputs, names, ref: np.ndarray, path: Path) -> dict[str, Any]:
@@ -389,8 +428,13 @@ def _export_onnx(prog, inputs, names, ref: np.ndarray, path: Path) -> dict[str, 
     return note
 
 
-def export_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> Path:
+def export_run(
+    run_dir: str | os.PathLike, dest: str | os.PathLike, *, onnx: bool = True, check: bool = True
+) -> Path:
     """Exports seed 0 of the latest checkpoint under ``run_dir/checkpoints`` into ``dest``.
+
+    A checkpoint whose stored config lacks fields added later gets their defaults (as
+    ``trainer.config_from_dict`` does); ``onnx`` and ``check`` are passed to :func:`export_model`.
 
     Raises:
         FileNotFoundError: no checkpoint there.
@@ -419,7 +463,7 @@ def export_run(run_dir: str | os.PathLike, dest: str | os.PathLike) -> Path:
         cfg = cfg.with_norm_stats(ckpt.norm_stats)
     _check_weights(cfg, ckpt.model_state["params"], name)
     model = trainer.restore_model(ckpt, seed_index=0, cfg=cfg)
-    return export_model(cfg, model, dest)
+    return export_model(cfg, model, dest, onnx=onnx, check=check)
 
 
 def _flat_shapes(tree, prefix=()) -> dict[str, tuple[int, ...]]:

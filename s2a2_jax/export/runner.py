@@ -20,15 +20,29 @@ paper updates audio at 10 Hz while acting at 30 Hz). Precomputed ``"spatial_map"
 
 Execution follows the policy: ACT with temporal ensembling predicts a chunk at every call, the
 others plan a chunk and execute ``n_action_steps`` of it (starting at ``exec_start``).
+
+CPU latency (measured on a shared 2-core machine, see ``benchmarks/export_latency.py``): torch's
+OpenMP threads busy-wait at every operator's barrier by default; when a core is busy (the robot's
+other processes, the JAX front-end's threads) the waiting thread burns its time slice and the
+policy ran ~10x slower (3 s instead of 0.3 s for ACT). Importing this module therefore sets
+``OMP_WAIT_POLICY=PASSIVE`` unless already set, which only takes effect when torch is imported
+*after* it (import the runner first, or export the variable in the robot's shell). On the CPU,
+``from_exported`` also freezes the program and applies ``torch.jit.optimize_for_inference``
+(oneDNN convolutions with pre-packed weights; checked against the plain program at load), and
+warms it up so that the first ``select_action`` does not pay TorchScript's profiling runs.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import warnings
 from pathlib import Path
 
-import numpy as np
-import torch
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from s2a2_jax.export import torch_modules as tm
 
@@ -38,7 +52,9 @@ ACOUSTIC_KEYS = ("spatial_map", "spectrogram")
 class S2A2Policy:
     """A loaded export folder; see the module docstring."""
 
-    def __init__(self, meta: dict, program, device: str = "cpu", seed: int = 0):
+    def __init__(
+        self, meta: dict, program, device: str = "cpu", seed: int = 0, frontend_device="cpu"
+    ):
         self.meta = meta
         self.cfg = meta["config"]
         self.keys = [k for k in tm.OBS_KEY_ORDER if k in tm.obs_keys(self.cfg)]
@@ -56,28 +72,68 @@ class S2A2Policy:
         self._fe_state = None
         self._features: dict[str, np.ndarray] = {}
         if any(k in self.keys for k in ACOUSTIC_KEYS):
-            self._frontend = _JaxFrontEnd(meta["audio"], meta["geometry"])
+            self._frontend = _JaxFrontEnd(meta["audio"], meta["geometry"], frontend_device)
         self.reset()
 
     @classmethod
-    def from_exported(cls, directory: str | Path, device: str = "cpu", seed: int = 0):
+    def from_exported(
+        cls,
+        directory: str | Path,
+        device: str = "cpu",
+        seed: int = 0,
+        *,
+        threads: int | None = None,
+        optimize: bool = True,
+        warmup: bool = True,
+        frontend_device: str = "cpu",
+    ):
         """Loads ``policy.pt`` and ``config.json`` from an export folder.
 
         Args:
             directory: the folder ``export_run`` wrote.
             device: torch device for the policy (``"cpu"`` or ``"cuda"``).
             seed: seed of the sampler noise.
+            threads: torch intra-op threads (process-wide ``torch.set_num_threads``); None
+                keeps torch's setting (one per core).
+            optimize: on the CPU, freeze + ``optimize_for_inference`` the program (kept only if
+                it reproduces the plain program within 1e-4 on a test input).
+            warmup: run the program (and the audio front-end) a few times at load.
+            frontend_device: JAX platform of the audio front-end (``"cpu"``, ``"gpu"``).
         """
         d = Path(directory)
         for f in ("config.json", "policy.pt"):
             if not (d / f).is_file():
                 raise ValueError(f"{d} is not an export folder: missing {f}")
+        if threads is not None:
+            if int(threads) < 1:
+                raise ValueError(f"threads must be >= 1 or None, got {threads}")
+            torch.set_num_threads(int(threads))
         meta = json.loads((d / "config.json").read_text())
-        if torch.device(device).type == "cpu":
+        dev = torch.device(device)
+        example = _example_inputs(meta, dev)
+        if dev.type == "cpu":
             program = torch.jit.load(str(d / "policy.pt"), map_location=device).eval()
+            if optimize:
+                program = _optimized(program, example)
         else:  # the CPU trace bakes in CPU tensor constants: re-trace the twin on the device
-            program = _trace_on_device(d, meta, torch.device(device))
-        return cls(meta, program, device=device, seed=seed)
+            program = _trace_on_device(d, meta, dev, example)
+        pol = cls(meta, program, device=device, seed=seed, frontend_device=frontend_device)
+        if warmup:
+            pol.warmup(example)
+        return pol
+
+    def warmup(self, example=None, n: int = 3) -> None:
+        """Runs the program ``n`` times (TorchScript profiles and specializes the graph over
+        its first calls) and the audio front-end once, then :meth:`reset`."""
+        example = _example_inputs(self.meta, self.device) if example is None else example
+        with torch.no_grad():
+            for _ in range(n):
+                self.program(*example)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        if self._frontend is not None:
+            self._frontend.update(self._fe_state, self._frontend.zero_window())
+        self.reset()
 
     def reset(self) -> None:
         """Starts a new episode (clears history, queue, ensembler and the NMF warm start)."""
@@ -137,7 +193,35 @@ class S2A2Policy:
         return self.queue.pop()[0].numpy()
 
 
-def _trace_on_device(d: Path, meta: dict, device: torch.device):
+def _example_inputs(meta: dict, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """Fixed pseudo-random inputs of the program's shapes (obs in [0, 1], noise N(0, 1))."""
+    g = torch.Generator().manual_seed(0)
+    obs = [torch.rand(s, generator=g) for s in meta["inputs"].values()]
+    noise = [torch.randn(s, generator=g) for s in meta["noise"].values()]
+    return tuple(x.to(device) for x in obs + noise)
+
+
+def _optimized(program, example, tol: float = 1e-4):
+    """``optimize_for_inference(freeze(program))`` if it reproduces ``program`` on ``example``
+    within ``tol`` (max abs), else ``program`` (with a warning)."""
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            opt = torch.jit.optimize_for_inference(torch.jit.freeze(program))
+            ref, out = program(*example), opt(*example)
+        diff = float((ref - out).abs().max())
+    except Exception as e:  # noqa: BLE001 - an optimization pass failing means "keep the plain"
+        msg = f"optimize_for_inference failed ({type(e).__name__}: {e}); plain program"
+        warnings.warn(msg, stacklevel=3)
+        return program
+    if not diff <= tol:  # also NaN
+        msg = f"optimized program differs by {diff} > {tol}; using the plain program"
+        warnings.warn(msg, stacklevel=3)
+        return program
+    return opt
+
+
+def _trace_on_device(d: Path, meta: dict, device: torch.device, example=None):
     """The twin rebuilt from ``model.safetensors`` and traced on ``device`` (e.g. cuda)."""
     from safetensors.torch import load_file
 
@@ -145,16 +229,17 @@ def _trace_on_device(d: Path, meta: dict, device: torch.device):
     prog = tm.ExportedPolicy(meta["config"], stats)
     prog.load_state_dict(load_file(str(d / "model.safetensors")), strict=True)
     prog = prog.to(device).eval()
-    shapes = [*meta["inputs"].values(), *meta["noise"].values()]
-    example = tuple(torch.zeros(s, device=device) for s in shapes)
-    with torch.no_grad():
-        return torch.jit.trace(prog, example, check_trace=False)
+    example = _example_inputs(meta, device) if example is None else example
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return torch.jit.freeze(torch.jit.trace(prog, example, check_trace=False))
 
 
 class _JaxFrontEnd:
-    """The JAX audio front-end (CPU), jitted once; imported only when a condition needs it."""
+    """The JAX audio front-end, jitted once on ``platform``'s first device (default the CPU);
+    imported only when a condition needs it."""
 
-    def __init__(self, audio: dict, geometry: dict):
+    def __init__(self, audio: dict, geometry: dict, platform: str = "cpu"):
         import jax
 
         from audio import arrays, frontend
@@ -168,18 +253,27 @@ class _JaxFrontEnd:
             mics_per_array=int(geometry["mics_per_array"]),
         )
         self.fe = frontend.FrontEnd(self.config, geo)
-        self._cpu = jax.devices("cpu")[0]
+        try:
+            self._dev = jax.devices(platform)[0]
+        except RuntimeError as e:
+            raise ValueError(f"frontend_device {platform!r} has no JAX device: {e}") from e
+        self.device = f"{self._dev.platform}:{self._dev.device_kind}"
         self._update = jax.jit(self.fe.update)
+        self._n_mics = geo.n_mics
 
     def init(self):
         import jax
 
-        return jax.device_put(self.fe.init(None), self._cpu)
+        return jax.device_put(self.fe.init(None), self._dev)
+
+    def zero_window(self) -> np.ndarray:
+        """A silent (32, n_samples) window (for warm-up)."""
+        return np.zeros((self._n_mics, self.config.n_samples), np.float32)
 
     def update(self, state, window):
         import jax
 
         self.fe.check_window(window)
-        w = jax.device_put(np.asarray(window, np.float32), self._cpu)
+        w = jax.device_put(np.asarray(window, np.float32), self._dev)
         state, feats = self._update(state, w)
         return state, {k: np.asarray(feats[k]) for k in ACOUSTIC_KEYS}

@@ -5,7 +5,7 @@ sampler noise drawn from the same key (``convert.jax_noise``); tolerance 1e-4 in
 ``policy.pt`` is loaded in a subprocess in which ``import jax`` fails. Cases (CI presets, kept
 small for time): ACT under all four conditions; Diffusion under ``s2a2`` (DDPM) and
 ``baseline`` (DDIM with the resize path); VQ-BeT under ``s2a2`` and ``baseline`` (with the
-camera resize). The pi0-style policy has no torch twin yet.
+camera resize); the pi0-style policy (``tiny`` preset) under all four conditions.
 """
 
 from __future__ import annotations
@@ -25,12 +25,15 @@ from policies import base
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
+# One torch thread per pytest worker: CI runs 2 workers on 2 cores, and oversubscribed OpenMP
+# threads spin at every barrier (see s2a2_jax/export/runner.py).
+torch.set_num_threads(1)
 
 from s2a2_jax.export import convert  # noqa: E402
 from s2a2_jax.export import torch_modules as tm  # noqa: E402
 
 TOL = 1e-4
-CASES = {
+CASES = {  # name: (policy, condition, overrides) on the ci preset ("preset" overrides it)
     "act-baseline": ("act", "baseline", {}),
     "act-s2a2": ("act", "s2a2", {}),
     "act-wo_spec": ("act", "wo_spec", {}),
@@ -43,6 +46,10 @@ CASES = {
     ),
     "vqbet-s2a2": ("vqbet", "s2a2", {}),
     "vqbet-baseline": ("vqbet", "baseline", dict(encoder_hw=(12, 12))),
+    "pi0-baseline": ("pi0", "baseline", dict(preset="tiny")),
+    "pi0-s2a2": ("pi0", "s2a2", dict(preset="tiny")),
+    "pi0-wo_spec": ("pi0", "wo_spec", dict(preset="tiny")),
+    "pi0-wo_spat": ("pi0", "wo_spat", dict(preset="tiny")),
 }
 
 
@@ -55,7 +62,8 @@ def _stats(cfg, rng):
 
 def _make(case, rng):
     name, cond, kw = CASES[case]
-    cfg = policies.config(name, "ci", cond, **kw)
+    kw = dict(kw)
+    cfg = policies.config(name, kw.pop("preset", "ci"), cond, **kw)
     cfg = cfg.with_norm_stats(_stats(cfg, rng))
     return cfg, cfg.create(jax.random.key(0))
 
@@ -79,6 +87,7 @@ def exported(tmp_path_factory):
         import sys, json, numpy as np
         sys.modules["jax"] = None  # any import of jax now fails
         import torch
+        torch.set_num_threads(1)
         res = {}
         for d in sys.argv[1:]:
             prog = torch.jit.load(d + "/policy.pt")
@@ -138,7 +147,7 @@ def test_export_files_and_safetensors_round_trip(exported):
     np.testing.assert_allclose(out, e["ref"], atol=TOL, rtol=0)
 
 
-@pytest.mark.parametrize("case", ["act-s2a2", "diffusion-baseline", "vqbet-s2a2"])
+@pytest.mark.parametrize("case", ["act-s2a2", "diffusion-baseline", "vqbet-s2a2", "pi0-s2a2"])
 def test_onnx_matches_jax(exported, tmp_path, case):
     ort = pytest.importorskip("onnxruntime")
     e = exported[case]
@@ -213,30 +222,42 @@ def _write_checkpoint(run_dir, cfg, model, drop=(), policy=None):
     mgr.close()
 
 
-def test_export_run_old_config_and_wrong_policy(exported, tmp_path):
-    e = exported["act-baseline"]
-    # An earlier config version: no `pretrained_backbone` / `temporal_ensemble_coeff` fields.
-    _write_checkpoint(
-        tmp_path / "run",
-        e["cfg"],
-        e["model"],
-        drop=("pretrained_backbone", "temporal_ensemble_coeff"),
-    )
-    dest = convert.export_run(tmp_path / "run", tmp_path / "out")
+#: Per policy: the case whose model is checkpointed, and optional config fields an earlier config
+#: version did not have (their defaults equal the case's values, so the weights still fit).
+OLD_CONFIG = {
+    "act": ("act-baseline", ("pretrained_backbone", "temporal_ensemble_coeff")),
+    "diffusion": ("diffusion-s2a2", ("prediction_type", "mask_loss")),
+    "vqbet": ("vqbet-s2a2", ("gpt_dropout", "vq_revive")),
+    "pi0": ("pi0-s2a2", ("time_beta",)),
+}
+
+
+@pytest.mark.parametrize("name", list(OLD_CONFIG))
+def test_export_run_old_config_and_wrong_policy(exported, tmp_path, name):
+    case, drop = OLD_CONFIG[name]
+    e = exported[case]
+    names = list(OLD_CONFIG)
+    other = exported[OLD_CONFIG[names[(names.index(name) + 1) % len(names)]][0]]
+    # An earlier config version: optional fields missing from the stored config.
+    _write_checkpoint(tmp_path / "run", e["cfg"], e["model"], drop=drop)
+    dest = convert.export_run(tmp_path / "run", tmp_path / "out", onnx=False, check=False)
     meta = json.loads((dest / "config.json").read_text())
-    assert meta["checks"]["torch_vs_jax_max_abs"] <= TOL
+    assert meta["policy"] == name and all(f in meta["config"] for f in drop)
     prog = torch.jit.load(str(dest / "policy.pt"))
     out = convert.torch_actions(prog, e["cfg"], e["obs"], e["noise"])
     np.testing.assert_allclose(out, e["ref"], atol=TOL, rtol=0)
-    # A policy without a torch twin.
-    _write_checkpoint(tmp_path / "run2", e["cfg"], e["model"], policy="bet_transformer")
-    with pytest.raises(ValueError, match="bet_transformer.*exportable"):
-        convert.export_run(tmp_path / "run2", tmp_path / "out2")
-    # Weights of another policy type under an ACT config.
-    d = exported["diffusion-s2a2"]
-    _write_checkpoint(tmp_path / "run3", e["cfg"], d["model"])
-    with pytest.raises(ValueError, match="do not match"):
+    # Weights of another policy type under this policy's config.
+    _write_checkpoint(tmp_path / "run3", e["cfg"], other["model"])
+    with pytest.raises(ValueError, match=f"do not match a {name!r} model"):
         convert.export_run(tmp_path / "run3", tmp_path / "out3")
+    # Another policy type's config stored under this policy's name.
+    _write_checkpoint(tmp_path / "run4", other["cfg"], other["model"], policy=name)
+    with pytest.raises(ValueError, match=f"does not match a {name!r} config"):
+        convert.export_run(tmp_path / "run4", tmp_path / "out4")
+    if name == "act":  # a policy without a torch twin
+        _write_checkpoint(tmp_path / "run2", e["cfg"], e["model"], policy="bet_transformer")
+        with pytest.raises(ValueError, match="bet_transformer.*exportable"):
+            convert.export_run(tmp_path / "run2", tmp_path / "out2")
 
 
 def test_runner_select_action(exported):
@@ -288,3 +309,42 @@ def test_runner_select_action(exported):
         np.testing.assert_allclose(a, a_j, atol=TOL, rtol=0)
     with pytest.raises(ValueError, match="audio"):
         S2A2Policy.from_exported(e["dest"]).select_action({"rgb": rgb, "state": state})
+
+
+def test_runner_pi0_action_queue(exported):
+    """pi0 through the runner: one planned chunk per ``n_action_steps`` calls, popped in order,
+    equal to the JAX model on the same history and noise."""
+    from s2a2_jax.export.runner import S2A2Policy
+
+    e = exported["pi0-baseline"]
+    cfg, model = e["cfg"], e["model"]
+    pol = S2A2Policy.from_exported(e["dest"], seed=4)
+    assert pol._frontend is None and pol.ensembler is None
+    rng = np.random.default_rng(6)
+    obs = {
+        "rgb": rng.uniform(size=(cfg.n_cams, *cfg.image_hw, 3)).astype(np.float32),
+        "state": rng.normal(size=(cfg.d_state,)).astype(np.float32),
+    }
+    gen = torch.Generator().manual_seed(4)
+    noise = torch.randn(tm.noise_shapes(pol.cfg, 1)["noise"], generator=gen).numpy()
+    acts = [pol.select_action(obs) for _ in range(cfg.n_action_steps + 1)]
+    batch = {k: v[None, None] for k, v in obs.items()}
+    from flax import nnx
+
+    graphdef, state = nnx.split(model)
+    from policies import pi0 as jpi0
+
+    @jax.jit
+    def run(state, obs, x1):
+        m = nnx.merge(graphdef, state)
+        o = base.normalize_obs(cfg, obs)
+        kv = m.prefix_kv(o)
+        s = o["state"][:, -1]
+        v = lambda x, t: m.velocity_cached(kv, s, x, t)
+        chunk = jpi0.euler_integrate(v, x1, cfg.n_inference_steps)[..., : cfg.d_action]
+        return base.unnormalize_actions(cfg, chunk)
+
+    ref = np.asarray(run(state, batch, jax.numpy.asarray(noise)))[0]
+    want = ref[cfg.exec_start : cfg.exec_start + cfg.n_action_steps]
+    np.testing.assert_allclose(np.stack(acts[:-1]), want, atol=TOL, rtol=0)
+    assert np.max(np.abs(acts[-1] - acts[0])) > 1e-3  # a new chunk with new noise
