@@ -365,6 +365,11 @@ class ACT(nnx.Module):
 
     def _decode(self, obs, z, keys):
         """Predicted chunk (B, horizon, d_action) given latent z (B, latent_dim)."""
+        _, y = self._features(obs, z, keys)
+        return self.action_head(y).astype(jnp.float32)
+
+    def _features(self, obs, z, keys):
+        """Encoder output (B, 2 + n_tokens, D) and normed decoder output (B, horizon, D)."""
         cfg = self.cfg
         dt = cfg.compute_dtype
         state = obs["state"][:, -1]
@@ -380,8 +385,7 @@ class ACT(nnx.Module):
         y = jnp.zeros((b, cfg.horizon, cfg.dim_model), dt)
         for lyr in self.dec_layers:
             y = lyr(y, x, qpos, pos, keys)
-        y = self.dec_norm(y)
-        return self.action_head(y).astype(jnp.float32)
+        return x, self.dec_norm(y)
 
     # ---- contract --------------------------------------------------------------------------
 
@@ -414,3 +418,36 @@ class ACT(nnx.Module):
         cfg.validate_obs(obs)
         b = obs["state"].shape[0]
         return self._decode(obs, jnp.zeros((b, cfg.latent_dim), jnp.float32), None)
+
+    def latent_tokens(self, obs, key):
+        """Per-token features of one inference (latent 0, no dropout; ``key`` unused).
+
+        Returns:
+            ``{"intermediate": (B, 2 + n_tokens, dim_model), "final": (B, horizon, dim_model)}``
+            float32: the transformer encoder output over [latent, state, observation tokens]
+            and the decoder output after its final LayerNorm, the input of ``action_head``.
+        """
+        del key
+        cfg = self.cfg
+        cfg.validate_obs(obs)
+        b = obs["state"].shape[0]
+        mem, y = self._features(obs, jnp.zeros((b, cfg.latent_dim), jnp.float32), None)
+        return {"intermediate": mem.astype(jnp.float32), "final": y.astype(jnp.float32)}
+
+    def latents(self, obs_history, key):
+        """Latent features of one inference for the paper's t-SNE analysis (Appendix B).
+
+        Args:
+            obs_history: normalized observations ``{key: (B, T_obs, ...)}``, as
+                :meth:`sample_actions` takes them.
+            key: PRNG key (unused: ACT's inference is deterministic).
+
+        Returns:
+            ``{"intermediate": (B, dim_model), "final": (B, dim_model)}`` float32:
+            ``intermediate`` is the transformer encoder's output (the memory the decoder
+            attends to) averaged over its [latent, state, image/acoustic] tokens; ``final`` is
+            the decoder output just before the action head (after the decoder LayerNorm)
+            averaged over the ``horizon`` query tokens. The action head is affine, so
+            ``action_head(final)`` equals the mean over the chunk of :meth:`sample_actions`.
+        """
+        return base.mean_tokens(self.latent_tokens(obs_history, key))

@@ -58,6 +58,12 @@ Model (an ``nnx.Module`` holding ``cfg``), used functionally
   mutation (so it can be called inside ``jax.lax.scan``); obs normalized, actions normalized
   (undo with :func:`unnormalize_actions`).
 
+* ``model.latents(obs, key) -> {"intermediate": (B, D1), "final": (B, D2)}`` float32: the
+  features of one inference for the paper's latent analysis (Sec. 4.1.2, Appendix B), each
+  averaged over its sequence axis; same ``obs`` and ``key`` as ``sample_actions`` (with the same
+  key the stochastic policies follow the same sampling trajectory). No state mutation, jittable
+  and vmappable; each model's docstring says which layers it takes.
+
 Trainable parameters are ``nnx.Param``; frozen BatchNorm statistics/affines are
 :class:`Buffer` (never trained); running BatchNorm statistics are ``nnx.BatchStat``.
 
@@ -613,6 +619,16 @@ def loss_fn(graphdef, params, rest, batch, key):
 def sample_fn(graphdef, params, rest, obs, key):
     """Pure ``sample_actions`` for jit: (B, horizon, d_action) normalized actions."""
     return nnx.merge(graphdef, params, rest).sample_actions(obs, key)
+
+
+def latents_fn(graphdef, params, rest, obs, key):
+    """Pure ``latents`` for jit: ``{"intermediate": (B, D1), "final": (B, D2)}`` float32."""
+    return nnx.merge(graphdef, params, rest).latents(obs, key)
+
+
+def mean_tokens(tokens: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+    """Averages per-token features ``{name: (B, L, D)}`` over L: ``{name: (B, D)}`` float32."""
+    return {k: jnp.mean(v.astype(jnp.float32), axis=1) for k, v in tokens.items()}
 
 
 def count_params(tree) -> int:

@@ -77,7 +77,8 @@ def ddpm_sample(
     betas: np.ndarray,
     clip: float | None = 1.0,
     prediction: str = "epsilon",
-) -> jax.Array:
+    has_aux: bool = False,
+):
     """Ancestral DDPM sampling (diffusers' DDPMScheduler, fixed_small variance).
 
     Noise: ``keys = jax.random.split(key, T + 1)``; ``x_T = normal(keys[0], shape)``; the step at
@@ -91,9 +92,11 @@ def ddpm_sample(
         betas: (T,) beta schedule.
         clip: clip the predicted x0 to [-clip, clip] (None: no clipping).
         prediction: ``"epsilon"`` (the paper) or ``"sample"``.
+        has_aux: ``eps_fn`` returns ``(output, aux)`` (aux a pytree); the sampler then also
+            returns the aux of every step stacked in sampling order (T, ...).
 
     Returns:
-        x_0 of ``shape`` (float32).
+        x_0 of ``shape`` (float32), or ``(x_0, aux)`` with ``has_aux``.
     """
     t_count = len(betas)
     abar = alphas_cumprod(betas)
@@ -112,15 +115,17 @@ def ddpm_sample(
     def step(x, inp):
         t, k = inp
         sa, s1a, cx0, cxt, sig = (c[t] for c in consts)
-        out = eps_fn(x, jnp.full((shape[0],), t, jnp.int32)).astype(jnp.float32)
+        out = eps_fn(x, jnp.full((shape[0],), t, jnp.int32))
+        out, aux = out if has_aux else (out, None)
+        out = out.astype(jnp.float32)
         x0 = out if prediction == "sample" else (x - s1a * out) / sa
         if clip is not None:
             x0 = jnp.clip(x0, -clip, clip)
         x = cx0 * x0 + cxt * x + sig * jax.random.normal(k, shape, jnp.float32)
-        return x, None
+        return x, aux
 
-    x, _ = jax.lax.scan(step, x, (ts, keys[1:]))
-    return x
+    x, aux = jax.lax.scan(step, x, (ts, keys[1:]))
+    return (x, aux) if has_aux else x
 
 
 def ddim_timesteps(num_train: int, num_inference: int) -> np.ndarray:
@@ -138,9 +143,11 @@ def ddim_sample(
     num_inference: int,
     clip: float | None = 1.0,
     prediction: str = "epsilon",
-) -> jax.Array:
+    has_aux: bool = False,
+):
     """Deterministic DDIM sampling (eta = 0, ``set_alpha_to_one``): from ``x_T ~ normal(key)``,
-    ``x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps`` at each of the DDIM timesteps."""
+    ``x_prev = sqrt(abar_prev) x0 + sqrt(1 - abar_prev) eps`` at each of the DDIM timesteps.
+    ``has_aux`` as :func:`ddpm_sample` (aux stacked over the ``num_inference`` steps)."""
     t_count = len(betas)
     abar = alphas_cumprod(betas)
     ts = ddim_timesteps(t_count, num_inference)
@@ -153,17 +160,19 @@ def ddim_sample(
 
     def step(x, i):
         t = jnp.asarray(ts, jnp.int32)[i]
-        out = eps_fn(x, jnp.full((shape[0],), t, jnp.int32)).astype(jnp.float32)
+        out = eps_fn(x, jnp.full((shape[0],), t, jnp.int32))
+        out, aux = out if has_aux else (out, None)
+        out = out.astype(jnp.float32)
         if prediction == "sample":
             x0, eps = out, (x - sa[i] * out) / s1a[i]
         else:
             x0, eps = (x - s1a[i] * out) / sa[i], out
         if clip is not None:
             x0 = jnp.clip(x0, -clip, clip)
-        return sap[i] * x0 + s1ap[i] * eps, None
+        return sap[i] * x0 + s1ap[i] * eps, aux
 
-    x, _ = jax.lax.scan(step, x, jnp.arange(len(ts)))
-    return x
+    x, aux = jax.lax.scan(step, x, jnp.arange(len(ts)))
+    return (x, aux) if has_aux else x
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,6 +292,12 @@ class UNet1d(nnx.Module):
         self.final = Conv1d(down_dims[0], d_action, 1, rngs=rngs, dtype=dtype)
 
     def __call__(self, x, t, cond):
+        return self.features(x, t, cond)[0]
+
+    def features(self, x, t, cond):
+        """``(output (B, T, d_action) float32, mid (B, T / 2^(levels-1), down_dims[-1]),
+        pre_final (B, T, down_dims[0]))``: the prediction, the bottleneck (output of the mid
+        blocks) and the features entering the final 1x1 projection."""
         emb = self.step_l2(mish(self.step_l1(timestep_embedding(t, self.step_dim))))
         cond = jnp.concatenate([emb.astype(cond.dtype), cond], axis=-1)
         skips = []
@@ -293,10 +308,12 @@ class UNet1d(nnx.Module):
                 x = mods[2](x)
         for m in self.mids:
             x = m(x, cond)
+        mid = x
         for mods in self.ups:
             x = jnp.concatenate([x, skips.pop()], axis=-1)
             x = mods[2](mods[1](mods[0](x, cond), cond))
-        return self.final(self.final_block(x)).astype(jnp.float32)
+        pre_final = self.final_block(x)
+        return self.final(pre_final).astype(jnp.float32), mid, pre_final
 
 
 # --------------------------------------------------------------------------------------------
@@ -533,3 +550,52 @@ class DiffusionPolicy(nnx.Module):
                 eps_fn, key, shape, cfg.betas, n, cfg.clip_sample, cfg.prediction_type
             )
         return ddpm_sample(eps_fn, key, shape, cfg.betas, cfg.clip_sample, cfg.prediction_type)
+
+    def latents(self, obs_history, key):
+        """Latent features of one inference for the paper's t-SNE analysis (Appendix B).
+
+        Runs the same sampler as :meth:`sample_actions` (with the same ``key`` the same noise,
+        so the features belong to the chunk that call returns) and records the U-Net at two
+        denoising steps:
+
+        * ``intermediate`` (B, down_dims[-1]): the bottleneck, the output of the U-Net's mid
+          blocks between encoder and decoder, at the middle sampling step (index
+          ``n_steps // 2`` in sampling order, e.g. step 50 of 100 DDPM steps), averaged over
+          its (downsampled) time axis;
+        * ``final`` (B, down_dims[0]): the features entering the final 1x1 convolution that
+          gives the noise (or x0) prediction, at the last sampling step (t = 0), averaged over
+          the ``horizon`` time axis. That convolution is affine, so ``unet.final`` applied to
+          ``final`` is the time-mean of the last step's prediction.
+
+        Args:
+            obs_history: normalized observations ``{key: (B, n_obs_steps, ...)}``.
+            key: PRNG key of the sampler.
+
+        Returns:
+            ``{"intermediate": (B, D1), "final": (B, D2)}`` float32.
+        """
+        cfg = self.cfg
+        cfg.validate_obs(obs_history)
+        cond = self.global_cond(obs_history, train=False).astype(cfg.compute_dtype)
+        b = cond.shape[0]
+
+        def eps_fn(x, t):
+            out, mid, pre = self.unet.features(x, t, cond)
+            aux = {
+                "intermediate": jnp.mean(mid.astype(jnp.float32), axis=1),
+                "final": jnp.mean(pre.astype(jnp.float32), axis=1),
+            }
+            return out, aux
+
+        shape = (b, cfg.horizon, cfg.d_action)
+        if cfg.sampler == "ddim":
+            n = cfg.num_inference_steps or cfg.num_train_timesteps
+            _, aux = ddim_sample(
+                eps_fn, key, shape, cfg.betas, n, cfg.clip_sample, cfg.prediction_type, True
+            )
+        else:
+            n = cfg.num_train_timesteps
+            _, aux = ddpm_sample(
+                eps_fn, key, shape, cfg.betas, cfg.clip_sample, cfg.prediction_type, True
+            )
+        return {"intermediate": aux["intermediate"][n // 2], "final": aux["final"][n - 1]}

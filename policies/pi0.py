@@ -134,16 +134,18 @@ def flow_matching_targets(actions: jax.Array, noise: jax.Array, t: jax.Array):
     return tt * noise + (1.0 - tt) * actions, noise - actions
 
 
-def euler_integrate(velocity_fn, x1: jax.Array, n_steps: int) -> jax.Array:
+def euler_integrate(velocity_fn, x1: jax.Array, n_steps: int, has_aux: bool = False):
     """Integrates dx/dt = v(x, t) with ``n_steps`` Euler steps from t = 1 down to t = 0.
 
     Args:
         velocity_fn: ``v(x, t) -> dx/dt`` with x like ``x1`` and t a (B,) float32 array.
         x1: (B, ...) state at t = 1 (noise).
         n_steps: number of equal steps (dt = -1 / n_steps).
+        has_aux: ``velocity_fn`` returns ``(v, aux)`` (aux a pytree); the aux of every step is
+            then returned too, stacked in integration order (n_steps, ...).
 
     Returns:
-        x at t = 0, same shape and dtype as ``x1``.
+        x at t = 0, same shape and dtype as ``x1`` (``(x, aux)`` with ``has_aux``).
     """
     if n_steps < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
@@ -152,10 +154,12 @@ def euler_integrate(velocity_fn, x1: jax.Array, n_steps: int) -> jax.Array:
 
     def step(x, i):
         t = jnp.full((b,), 1.0 + i * dt, f32)
-        return x + dt * velocity_fn(x, t).astype(x.dtype), None
+        v = velocity_fn(x, t)
+        v, aux = v if has_aux else (v, None)
+        return x + dt * v.astype(x.dtype), aux
 
-    x0, _ = jax.lax.scan(step, x1, jnp.arange(n_steps, dtype=f32))
-    return x0
+    x0, aux = jax.lax.scan(step, x1, jnp.arange(n_steps, dtype=f32))
+    return (x0, aux) if has_aux else x0
 
 
 # --------------------------------------------------------------------------------------------
@@ -726,15 +730,23 @@ class Pi0(nnx.Module):
 
     def prefix_kv(self, obs):
         """Runs the prefix once: per-layer keys/values, each (depth, B, Lp, K, D)."""
+        return self._prefix(obs)[1]
+
+    def _prefix(self, obs):
+        """``(final-normed prefix hidden states (B, Lp, width), per-layer keys/values)``."""
         xp = self.embed_prefix(obs, train=False)
         b, lp = xp.shape[:2]
         pos = jnp.broadcast_to(jnp.arange(lp), (b, lp))
         mask = jnp.ones((b, lp, lp), bool)  # the prefix is bidirectional
-        _, _, kv = self.backbone(xp, None, pos, None, mask)
-        return kv
+        hp, _, kv = self.backbone(xp, None, pos, None, mask)
+        return hp, kv
 
     def velocity_cached(self, kv, state, x_t, t):
         """v(x_t, t) (B, H, max_action_dim) from cached prefix keys/values: suffix-only pass."""
+        return self.action_out_proj(self._action_features(kv, state, x_t, t)).astype(f32)
+
+    def _action_features(self, kv, state, x_t, t):
+        """Final-normed action-expert output at the action tokens (B, H, expert_width)."""
         cfg = self.cfg
         xs, ar = self.embed_suffix(state, x_t, t)
         b, ls = xs.shape[:2]
@@ -745,7 +757,7 @@ class Pi0(nnx.Module):
         mask = jnp.concatenate([jnp.ones((ls, lp), bool), suffix_mask], axis=1)
         mask = jnp.broadcast_to(mask[None], (b, ls, lp + ls))
         _, hs, _ = self.backbone(None, xs, None, pos, mask, kv_cache=kv)
-        return self.action_out_proj(hs[:, -cfg.horizon :]).astype(f32)
+        return hs[:, -cfg.horizon :]
 
     # ---- loss and sampling ----------------------------------------------------------------
 
@@ -781,3 +793,37 @@ class Pi0(nnx.Module):
         else:
             vel = lambda x, t: self.velocity_full(obs, x.astype(cfg.compute_dtype), t)
         return euler_integrate(vel, x1, cfg.n_inference_steps)[..., : cfg.d_action]
+
+    def latents(self, obs_history, key):
+        """Latent features of one inference for the paper's t-SNE analysis (Appendix B).
+
+        Runs the cached-prefix Euler sampler of :meth:`sample_actions` (with the same ``key``
+        the same noise, so the features belong to the chunk that call returns):
+
+        * ``intermediate`` (B, width): the prefix expert's final hidden state (after its final
+          RMSNorm) over the observation tokens (image patches and acoustic tokens), the
+          "foundation-model side" of the paper, averaged over the prefix tokens;
+        * ``final`` (B, expert_width): the action expert's final hidden state (after its final
+          RMSNorm) at the ``horizon`` action tokens, the input of ``action_out_proj``, at the
+          last Euler step (t = 1 / n_inference_steps), averaged over the action tokens.
+
+        Args:
+            obs_history: normalized observations ``{key: (B, n_obs_steps, ...)}``.
+            key: PRNG key of the initial noise.
+
+        Returns:
+            ``{"intermediate": (B, D1), "final": (B, D2)}`` float32.
+        """
+        cfg = self.cfg
+        cfg.validate_obs(obs_history)
+        state = obs_history["state"][:, -1]
+        b = state.shape[0]
+        x1 = jax.random.normal(key, (b, cfg.horizon, cfg.max_action_dim), f32)
+        hp, kv = self._prefix(obs_history)
+
+        def vel(x, t):
+            h = self._action_features(kv, state, x.astype(cfg.compute_dtype), t)
+            return self.action_out_proj(h).astype(f32), jnp.mean(h.astype(f32), axis=1)
+
+        _, final = euler_integrate(vel, x1, cfg.n_inference_steps, has_aux=True)
+        return {"intermediate": jnp.mean(hp.astype(f32), axis=1), "final": final[-1]}

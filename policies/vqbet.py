@@ -274,8 +274,9 @@ class GPT(nnx.Module):
     def __call__(self, tokens, key=None, return_middle: bool = False):
         """(B, L, d_in) -> (B, L, width); ``key`` None disables dropout.
 
-        With ``return_middle`` also returns the output of the middle block (the paper's
-        intermediate-layer feature for its t-SNE analysis).
+        With ``return_middle`` also returns the output of the middle block, block
+        ``max(n_layers // 2, 1) - 1`` (after half the blocks; the only block of a 1-layer GPT):
+        the paper's intermediate-layer feature for its t-SNE analysis.
         """
         n = tokens.shape[1]
         if n > self.pos.shape[0]:
@@ -289,7 +290,7 @@ class GPT(nnx.Module):
         middle = None
         for i, blk in enumerate(self.blocks):
             x = blk(x, keys[i + 1])
-            if i == len(self.blocks) // 2 - 1:
+            if i == max(len(self.blocks) // 2, 1) - 1:
                 middle = x
         x = self.ln_f(x)
         return (x, middle) if return_middle else x
@@ -660,3 +661,42 @@ class VQBeT(nnx.Module):
         logits, offsets = self.heads(obs, None, train=False)
         pred = self.decode_codes(self._sample_codes(logits, key), offsets)
         return pred.reshape(pred.shape[0], cfg.horizon, cfg.d_action)
+
+    # ---- latent analysis ------------------------------------------------------------------
+
+    def latent_tokens(self, obs, key=None):
+        """Per-token GPT features of one inference (no dropout; ``key`` unused).
+
+        Returns:
+            ``{"intermediate": (B, L, gpt_width), "final": (B, n_query_tokens, gpt_width)}``
+            float32: the middle GPT block's output over the whole sequence of L = T_obs x
+            tokens_per_step observation tokens + n_query_tokens query tokens, and the GPT
+            output (after its final LayerNorm) at the query tokens, the input of
+            ``code_head`` and ``offset_head``.
+        """
+        del key
+        cfg = self.cfg
+        tok = self.tokens(obs, train=False)
+        b = tok.shape[0]
+        q = jnp.broadcast_to(self.query_tokens[...][None], (b, *self.query_tokens.shape))
+        x, middle = self.gpt(jnp.concatenate([tok, q], axis=1), None, return_middle=True)
+        return {
+            "intermediate": middle.astype(f32),
+            "final": x[:, -cfg.n_query_tokens :].astype(f32),
+        }
+
+    def latents(self, obs_history, key):
+        """Latent features of one inference for the paper's t-SNE analysis (Appendix B).
+
+        Args:
+            obs_history: normalized observations ``{key: (B, n_obs_steps, ...)}``, as
+                :meth:`sample_actions` takes them.
+            key: PRNG key (unused: the features precede the code sampling).
+
+        Returns:
+            ``{"intermediate": (B, gpt_width), "final": (B, gpt_width)}`` float32:
+            ``intermediate`` is the output of the middle GPT block (see :class:`GPT`) averaged
+            over all observation and query tokens; ``final`` is the GPT output just before the
+            code and offset heads, averaged over the ``n_query_tokens`` action query tokens.
+        """
+        return base.mean_tokens(self.latent_tokens(obs_history, key))
