@@ -9,8 +9,9 @@ observation of raw sensors (the cameras, the 32-channel 1.0 s audio window, the 
   frontend    the JAX audio front-end (``real`` preset) on ``--frontend-device`` (default the CPU);
   policy      one chunk from the torch program (``policy.pt``, frozen + optimize_for_inference on
               the CPU; on cuda the twin traced there);
-  select      ``select_action`` with a new audio window and a re-plan (the worst step), wall
-              time, and ``select cpu`` its process CPU time (robust to other load on the machine);
+  select      ``select_action`` with a new audio window and a re-plan (the worst step);
+  ... cpu     the process CPU time of the same calls (all threads; robust to other load on a
+              shared machine, where wall times are inflated);
   jax         reference in the same process: the JAX model's jitted ``sample_actions`` +
               normalization on the default JAX device, in the config's dtype (pi0 paper: bf16;
               the torch twin computes float32); ratio = jax / torch policy.
@@ -34,6 +35,8 @@ import time
 
 # Before torch is imported: OpenMP threads sleep instead of spinning at barriers (see runner.py).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# JAX and torch share the GPU: no 75 % preallocation by JAX.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
@@ -53,14 +56,17 @@ def _stats(cfg):
     return base.compute_norm_stats(data)
 
 
-def _cpu_ms(fn, n: int) -> float:
-    """Median process CPU time of ``fn()`` over ``n`` calls, ms."""
-    out = []
-    for _ in range(n):
+def _with_cpu_time(fn):
+    """``fn`` wrapped to record the process CPU time of each call in ``wrapped.cpu_s``."""
+
+    def wrapped():
         c = time.process_time()
-        fn()
-        out.append(time.process_time() - c)
-    return 1e3 * float(np.median(out))
+        out = fn()
+        wrapped.cpu_s.append(time.process_time() - c)
+        return out
+
+    wrapped.cpu_s = []
+    return wrapped
 
 
 def _load(cfg, model, args, tmp):
@@ -116,7 +122,8 @@ def bench_policy(name, args, batch):
     pol.select_action(raw)
     cuda = args.device.startswith("cuda")
     sync = (lambda: torch.cuda.synchronize()) if cuda else (lambda: None)
-    rep = dict(n_repeat=args.repeat, n_warmup=2, sync=False)
+    # from_exported already warmed the program up; the first timed call is reported apart.
+    rep = dict(n_repeat=args.repeat, n_warmup=0, sync=False)
     res = {"preset": preset, "dtype_jax": cfg.dtype, "load_s": load_s}
     if pol._frontend is not None:
         st = pol._fe_state
@@ -131,15 +138,18 @@ def bench_policy(name, args, batch):
         sync()
         return out
 
-    res["policy"] = time_fn(chunk, **rep)
+    timed_chunk = _with_cpu_time(chunk)
+    res["policy"] = time_fn(timed_chunk, **rep)
+    res["policy_cpu_ms"] = 1e3 * float(np.median(timed_chunk.cpu_s[1:]))
 
     def select():
         pol.queue.reset()
         return pol.select_action(raw)
 
     if batch == 1:
-        res["select"] = time_fn(select, **rep)
-        res["select_cpu_ms"] = _cpu_ms(select, args.repeat)
+        timed = _with_cpu_time(select)
+        res["select"] = time_fn(timed, **rep)
+        res["select_cpu_ms"] = 1e3 * float(np.median(timed.cpu_s[1:]))
     obs = {k: jax.numpy.asarray(v.numpy()) for k, v in hist.items()}
     graphdef, state = nnx.split(model)
 
@@ -149,7 +159,9 @@ def bench_policy(name, args, batch):
         return base.unnormalize_actions(cfg, m.sample_actions(base.normalize_obs(cfg, obs), key))
 
     key = jax.random.key(0)
-    res["jax"] = time_fn(jax_chunk, state, obs, key, n_repeat=args.repeat, n_warmup=1)
+    timed_jax = _with_cpu_time(lambda: jax.block_until_ready(jax_chunk(state, obs, key)))
+    res["jax"] = time_fn(timed_jax, n_repeat=args.repeat, n_warmup=1)
+    res["jax_cpu_ms"] = 1e3 * float(np.median(timed_jax.cpu_s[1:]))
     res["jax_device"] = str(jax.devices()[0].platform)
     return res
 
@@ -205,9 +217,11 @@ def main(argv=None):
                     b,
                     ms("frontend"),
                     ms("policy"),
+                    r["policy_cpu_ms"],
                     ms("select"),
                     r.get("select_cpu_ms", float("nan")),
                     ms("jax"),
+                    r["jax_cpu_ms"],
                     ms("jax") / ms("policy"),
                 ]
             )
@@ -215,6 +229,7 @@ def main(argv=None):
                 f"{k} {v['median_s'] * 1e3:.1f} ms" for k, v in r.items() if isinstance(v, dict)
             )
             print(f"{name} b{b}: {timings}; load {r['load_s']:.1f} s", flush=True)
+            write_json(args.out, payload)  # after every row: a killed run keeps what it measured
     print_table(
         f"export latency ({args.condition}; torch on {args.device}, "
         f"{torch.get_num_threads()} threads; audio front-end JAX on {args.fe_device}; "
@@ -225,9 +240,11 @@ def main(argv=None):
             "batch",
             "frontend ms",
             "policy ms",
+            "policy cpu ms",
             "select_action ms",
             "select cpu ms",
             "jax ms",
+            "jax cpu ms",
             "jax/torch",
         ],
         rows,

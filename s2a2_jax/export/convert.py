@@ -283,7 +283,9 @@ def build_program(cfg, model):
     stats = cfg.norm_stats.to_dict() if cfg.norm_stats is not None else None
     prog = tm.ExportedPolicy(cdict, stats)
     sd = twin_state_dict(prog.model, model, resize_matrices(cfg))
-    prog.model.load_state_dict({k: torch.from_numpy(v) for k, v in sd.items()}, strict=True)
+    with warnings.catch_warnings():  # read-only views of JAX arrays; load_state_dict copies
+        warnings.simplefilter("ignore", UserWarning)
+        prog.model.load_state_dict({k: torch.from_numpy(v) for k, v in sd.items()}, strict=True)
     return prog.eval()
 
 

@@ -122,7 +122,7 @@ class S2A2Policy:
             pol.warmup(example)
         return pol
 
-    def warmup(self, example=None, n: int = 3) -> None:
+    def warmup(self, example=None, n: int = 2) -> None:
         """Runs the program ``n`` times (TorchScript profiles and specializes the graph over
         its first calls) and the audio front-end once, then :meth:`reset`."""
         example = _example_inputs(self.meta, self.device) if example is None else example

@@ -308,7 +308,9 @@ def test_runner_select_action(exported):
         a_j = np.asarray(base.unnormalize_actions(cfg, a_j))[0]
         np.testing.assert_allclose(a, a_j, atol=TOL, rtol=0)
     with pytest.raises(ValueError, match="audio"):
-        S2A2Policy.from_exported(e["dest"]).select_action({"rgb": rgb, "state": state})
+        S2A2Policy.from_exported(e["dest"], warmup=False).select_action(
+            {"rgb": rgb, "state": state}
+        )
 
 
 def test_runner_pi0_action_queue(exported):
