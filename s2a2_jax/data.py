@@ -14,8 +14,17 @@ On-disk format (one folder per task and resolution, ``<data_dir>/<task>_<size>px
         source_pos.npy      float32 (T, 3)
         source_active.npy   bool (T,)
         rgb.chk             uint8 (T, 2, H, W, 3)   chunked: one zlib-compressed frame per chunk
-        spatial_map.chk     uint8 (T, H, W, N)      map quantized to 0..255 (maps are in [0, 1])
-        spectrogram.chk     uint8 (T, H, W)         quantized likewise
+        spatial_map.chk     uint8 (T, H, W, N)      map quantized per frame and channel to 0..255
+                                                    between that frame's min and max
+        spatial_map_range.npy  float32 (T, N, 2)    the (min, max) of each frame and channel
+        spectrogram.chk     uint8 (T, H, W)         quantized likewise, per frame
+        spectrogram_range.npy  float32 (T, 2)
+
+The acoustic features keep their own units: the simulation map (log-DOA scores normalized by
+their sum over 360 azimuths, times the 1 / (d + 10 m) attenuation) peaks near 0.003, so a fixed
+[0, 1] -> 0..255 scale would store it as zeros. Loading returns ``min + q / 255 * (max - min)``,
+the values the live pipeline feeds a policy in closed-loop evaluation, to within 1/510 of each
+frame's range.
 
 A ``.chk`` file is ``b"S2A2CHK1"``, an 8-byte little-endian header length, a JSON header (dtype,
 shape, rows per chunk, codec, byte offset, length and CRC-32 of every chunk), then the chunks. Each
@@ -45,7 +54,7 @@ import jax
 import numpy as np
 
 FORMAT = "s2a2-dataset"
-VERSION = 1
+VERSION = 2
 CHUNK_MAGIC = b"S2A2CHK1"
 #: Fields stored per step, their dtype, and whether they use the chunked codec.
 STEP_FIELDS = {
@@ -55,8 +64,12 @@ STEP_FIELDS = {
     "source_active": ("bool", False),
     "rgb": ("uint8", True),
     "spatial_map": ("uint8", True),
+    "spatial_map_range": ("float32", False),
     "spectrogram": ("uint8", True),
+    "spectrogram_range": ("float32", False),
 }
+#: Quantized feature fields and the field holding each one's per-frame (min, max).
+RANGE_OF = {"spatial_map": "spatial_map_range", "spectrogram": "spectrogram_range"}
 #: Observation keys of the policy contract and the stored field each comes from.
 OBS_KEYS = ("rgb", "spatial_map", "spectrogram", "state")
 
@@ -193,14 +206,52 @@ class ChunkedArray:
 # --------------------------------------------------------------------------------------------
 
 
-def quantize01(x) -> np.ndarray:
-    """Maps values in [0, 1] to uint8 0..255 (clipped)."""
-    return np.round(np.clip(np.asarray(x, np.float32), 0.0, 1.0) * 255.0).astype(np.uint8)
+def quantize_frames(x, channels_last: bool):
+    """Quantizes frames to uint8 between each frame's (and channel's) min and max.
+
+    Works on numpy and on jax arrays (the collector quantizes on the device).
+
+    Args:
+        x: (..., H, W, C) if ``channels_last`` else (..., H, W) float frames, any units.
+        channels_last: whether the last axis holds channels (ranges are then per channel).
+
+    Returns:
+        ``(q, rng)``: uint8 ``q`` of the shape of ``x`` and float32 ``rng`` (..., C, 2) or
+        (..., 2) holding (min, max); a constant frame stores q = 0.
+    """
+    xp = np if isinstance(x, np.ndarray | np.generic) else _jnp()
+    x = xp.asarray(x, xp.float32)
+    axes = (-3, -2) if channels_last else (-2, -1)
+    lo = xp.min(x, axis=axes, keepdims=True)
+    hi = xp.max(x, axis=axes, keepdims=True)
+    span = hi - lo
+    safe = xp.where(span > 0, span, 1.0)
+    q = xp.round(xp.clip((x - lo) / safe, 0.0, 1.0) * 255.0).astype(xp.uint8)
+    rng = xp.stack([xp.squeeze(lo, axes), xp.squeeze(hi, axes)], axis=-1)
+    return q, rng.astype(xp.float32)
 
 
-def dequantize01(x) -> np.ndarray:
-    """Inverse of :func:`quantize01` (float32 in [0, 1])."""
-    return np.asarray(x, np.float32) / 255.0
+def dequantize_frames(q, rng, channels_last: bool) -> np.ndarray:
+    """Inverse of :func:`quantize_frames`: float32 ``min + q / 255 * (max - min)``.
+
+    Args:
+        q: uint8 (..., H, W, C) if ``channels_last`` else (..., H, W).
+        rng: (..., C, 2) or (..., 2): the (min, max) of each frame (and channel).
+    """
+    q = np.asarray(q, np.float32)
+    rng = np.asarray(rng, np.float32)
+    lo, hi = rng[..., 0], rng[..., 1]
+    if channels_last:
+        lo, hi = lo[..., None, None, :], hi[..., None, None, :]
+    else:
+        lo, hi = lo[..., None, None], hi[..., None, None]
+    return lo + q * ((hi - lo) / 255.0)
+
+
+def _jnp():
+    import jax.numpy as jnp
+
+    return jnp
 
 
 def dataset_dir(data_dir: str | os.PathLike, task: str, image_size: int) -> Path:
@@ -223,7 +274,23 @@ def _json_default(o):
 
 
 def write_episode(root: Path, index: int, steps: dict[str, np.ndarray]) -> Path:
-    """Writes one episode folder atomically (temporary folder, then rename)."""
+    """Writes one episode folder atomically (temporary folder, then rename).
+
+    ``steps`` holds every field of :data:`STEP_FIELDS`; ``spatial_map`` and ``spectrogram``
+    may be given as float frames instead (without their ``*_range``): they are quantized here.
+    """
+    steps = dict(steps)
+    for name, rname in RANGE_OF.items():
+        # Float features are quantized here; uint8 ones must come with their ranges.
+        if name in steps and rname not in steps:
+            if np.asarray(steps[name]).dtype == np.uint8:
+                raise ValueError(
+                    f"episode {index}: {name} is uint8 but {rname} is missing (pass float "
+                    "features, or quantize_frames' output with its range)"
+                )
+            steps[name], steps[rname] = quantize_frames(
+                np.asarray(steps[name], np.float32), channels_last=name == "spatial_map"
+            )
     missing = [k for k in STEP_FIELDS if k not in steps]
     if missing:
         raise ValueError(f"episode {index} lacks fields {missing}")
@@ -321,13 +388,16 @@ class Dataset:
         return len(self.episodes)
 
     def episode(self, i: int) -> dict[str, np.ndarray]:
-        """All steps of stored episode ``i`` (maps and spectrograms dequantized to float32)."""
+        """All steps of stored episode ``i`` (maps and spectrograms dequantized to float32, in
+        the pipeline's units; the ``*_range`` fields are folded into them)."""
         a = self._arrays[i]
         out = {}
         for name, (_d, chunked) in STEP_FIELDS.items():
+            if name in RANGE_OF.values():
+                continue
             v = a[name].read_all() if chunked else np.asarray(a[name])
-            if name in ("spatial_map", "spectrogram"):
-                v = dequantize01(v)
+            if name in RANGE_OF:
+                v = dequantize_frames(v, a[RANGE_OF[name]], name == "spatial_map")
             out[name] = v
         return out
 
@@ -358,8 +428,14 @@ def compute_stats(ds_root: Path, episodes: list[dict], max_image_samples: int = 
         for name in frames:
             arr = ChunkedArray(d / f"{name}.chk")
             k = min(len(arr), per_ep)
-            rows = arr.rows(np.sort(rng.choice(len(arr), size=k, replace=False)))
-            frames[name].append(rows.astype(np.float32) / 255.0)
+            idx = np.sort(rng.choice(len(arr), size=k, replace=False))
+            rows = arr.rows(idx)
+            if name in RANGE_OF:
+                rng_ = np.load(d / f"{RANGE_OF[name]}.npy")[idx]
+                rows = dequantize_frames(rows, rng_, name == "spatial_map")
+            else:
+                rows = rows.astype(np.float32) / 255.0
+            frames[name].append(rows)
 
     def block(x, channel_axes):
         x = np.asarray(x, np.float64)
@@ -434,7 +510,8 @@ class Sampler:
     Each batch is ``{"obs": {...}, "actions": (B, horizon, 9), "action_is_pad": (B, horizon)}``
     with observation arrays of shape (B, n_obs, ...): ``rgb`` float32 in [0, 1]
     (B, n_obs, 2, H, W, 3),
-    ``spatial_map`` float32 (B, n_obs, H, W, N), ``spectrogram`` float32 (B, n_obs, H, W),
+    ``spatial_map`` float32 (B, n_obs, H, W, N), ``spectrogram`` float32 (B, n_obs, H, W)
+    (both dequantized to the pipeline's units),
     ``state`` float32 (B, n_obs, 9). Normalization is the policy's business (stats in
     ``dataset.stats``).
 
@@ -495,8 +572,8 @@ class Sampler:
             for k in self.obs_keys:
                 src = arrs[k]
                 v = src.rows(obs_idx[b]) if isinstance(src, ChunkedArray) else src[obs_idx[b]]
-                if k in ("spatial_map", "spectrogram"):
-                    v = dequantize01(v)
+                if k in RANGE_OF:
+                    v = dequantize_frames(v, arrs[RANGE_OF[k]][obs_idx[b]], k == "spatial_map")
                 elif k == "rgb":
                     v = np.asarray(v, np.float32) / 255.0
                 obs[k].append(np.asarray(v))
@@ -607,16 +684,23 @@ def collect(
     env_overrides: dict | None = None,
     progress: bool = True,
     max_attempts: int | None = None,
+    segment_steps: int | None = None,
 ) -> Path:
     """Collects ``n_episodes`` successful expert demonstrations of ``task`` into ``out_dir``.
 
     The scripted expert (``envs.expert``) plans with privileged truth and acts on the environment
     inside the full :class:`~s2a2_jax.pipeline.Pipeline` (physics, both cameras, room acoustics,
-    front-end), ``batch`` episodes at a time in one jitted, vmapped ``lax.scan``. Only successful
-    episodes are stored (``n_failed`` counts the others); an episode is stored up to the step at
-    which it ended. Resumable: a killed run continues from the attempts recorded in
-    ``dataset.json`` (re-running an interrupted batch rewrites the same episode folders, so
-    nothing is duplicated).
+    front-end). Episodes are played in jitted segments of ``segment_steps`` control steps (a
+    ``lax.scan``; maps quantized on the device), so an episode stops being simulated soon after
+    it ends and the host never holds more than the running episodes. On an accelerator ``batch``
+    episodes run at once (vmapped, one compiled shape); on the CPU one episode runs per call
+    (vmapped MJX is far slower there) and each round plays only the episodes still needed.
+    Stored episodes are written on background threads while the next ones play.
+
+    Only successful episodes are stored (``n_failed`` counts the others); an episode is stored up
+    to the step at which it ended. Resumable: a killed run continues from the attempts recorded
+    in ``dataset.json`` (attempt ``i`` always replays the same episode, and an episode folder
+    without its record is discarded, so nothing is duplicated).
 
     Args:
         task: ``envs.names()``.
@@ -625,17 +709,21 @@ def collect(
         out_dir: the dataset folder.
         image_size: stored resolution of cameras, map and spectrogram (px).
         episode_steps: control steps per attempt (700 in the paper).
-        batch: episodes simulated in parallel.
+        batch: episodes simulated in parallel (accelerator) or per round (CPU).
         audio_rate_hz: acoustic update rate.
         seed: recorded seed (default: the int ``key``, else 0).
         env_overrides: passed to ``envs.make``.
         progress: show a progress bar.
         max_attempts: give up (DatasetError) after this many attempts (default 4 x n_episodes + 2
             batches).
+        segment_steps: control steps per compiled segment (default: about 32, dividing
+            ``episode_steps`` evenly).
 
     Returns:
         The dataset folder.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     import jax.numpy as jnp
 
     if n_episodes < 1 or batch < 1 or episode_steps < 1:
@@ -643,6 +731,8 @@ def collect(
             f"n_episodes, batch and episode_steps must be >= 1, got {n_episodes}, {batch}, "
             f"{episode_steps}"
         )
+    if segment_steps is not None and segment_steps < 1:
+        raise ValueError(f"segment_steps must be >= 1, got {segment_steps}")
     if isinstance(key, int):
         seed = key if seed is None else seed
         key = jax.random.key(key)
@@ -650,22 +740,21 @@ def collect(
     root = Path(out_dir)
     meta = _open_or_create(root, task, image_size, seed, audio_rate_hz)
     max_attempts = max_attempts or 4 * n_episodes + 2 * batch
-    cache_key = (
-        task,
-        tuple(sorted((env_overrides or {}).items())),
-        image_size,
-        audio_rate_hz,
-        episode_steps,
-        batch,
-    )
-    if cache_key in _COLLECT_CACHE:
-        run_batch = _COLLECT_CACHE[cache_key]
-    else:
-        run_batch = _build_collector(task, env_overrides, image_size, audio_rate_hz, episode_steps)
-        _COLLECT_CACHE[cache_key] = run_batch
-    for stray in (root / "episodes").glob(".tmp-*") if (root / "episodes").is_dir() else ():
-        shutil.rmtree(stray)  # an episode a killed run was writing
+    seg = segment_steps or default_segment_steps(episode_steps)
+    cache_key = (task, tuple(sorted((env_overrides or {}).items())), image_size, audio_rate_hz, seg)
+    if cache_key not in _COLLECT_CACHE:
+        _COLLECT_CACHE[cache_key] = _Collector(task, env_overrides, image_size, audio_rate_hz, seg)
+    collector = _COLLECT_CACHE[cache_key]
+    eps_dir = root / "episodes"
+    if eps_dir.is_dir():
+        # A folder a killed run was writing (.tmp-*), or one renamed into place whose record
+        # never reached dataset.json: the attempt is replayed, so the folder goes.
+        recorded = {f"{e['index']:06d}" for e in meta["episodes"]}
+        for d in eps_dir.iterdir():
+            if d.name not in recorded:
+                shutil.rmtree(d) if d.is_dir() else d.unlink()
     bar = _progress(progress, f"collect {task}", n_episodes, len(meta["episodes"]))
+    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="s2a2-write")
     try:
         while len(meta["episodes"]) < n_episodes:
             if meta["n_attempts"] >= max_attempts:
@@ -674,49 +763,42 @@ def collect(
                     f"after {meta['n_attempts']} attempts; the expert fails too often"
                 )
             first = meta["n_attempts"]
-            idx = jnp.arange(first, first + batch)
+            needed = n_episodes - len(meta["episodes"])
+            n_play = batch if collector.batched else min(batch, needed, max_attempts - first)
+            idx = jnp.arange(first, first + n_play)
             keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(idx)
-            actions, rec = jax.device_get(run_batch(keys))
-            for j in range(batch):
-                if len(meta["episodes"]) >= n_episodes:
-                    break
-                done = np.asarray(rec["done"][j]) > 0
-                success = np.asarray(rec["success"][j]) > 0
-                # rec[t] is the state before action t; the episode ended after action t_end - 1.
-                ended = np.where(done)[0]
-                t_end = int(ended[0]) if len(ended) else episode_steps
-                ok = bool(len(ended) and success[t_end])
-                if not ok:
+            written: dict[int, tuple[Any, dict]] = {}
+            for j, ep in collector.play(keys, episode_steps):
+                if not ep["success"]:
                     meta["n_failed"] += 1
                     continue
-                o = rec["obs"]
-                steps = {
-                    "state": o["state"][j, :t_end],
-                    "action": actions[j, :t_end],
-                    "source_pos": rec["source_pos"][j, :t_end],
-                    "source_active": rec["source_active"][j, :t_end],
-                    "rgb": o["rgb"][j, :t_end],
-                    "spatial_map": quantize01(o["spatial_map"][j, :t_end]),
-                    "spectrogram": quantize01(o["spectrogram"][j, :t_end]),
-                }
                 index = first + j
-                write_episode(root, index, steps)
+                written[index] = (pool.submit(write_episode, root, index, ep["steps"]), ep)
+                if len(written) <= needed:
+                    bar.advance()
+            # Keep the first ``needed`` successes in attempt order (a batch can hold more).
+            for n_kept, index in enumerate(sorted(written)):
+                future, ep = written[index]
+                path = future.result()
+                if n_kept >= needed:
+                    shutil.rmtree(path)
+                    continue
                 meta["episodes"].append(
                     {
                         "index": index,
-                        "length": t_end,
+                        "length": ep["length"],
                         "seed": seed,
                         "attempt": index,
                         "success": True,
-                        "sound_id": int(np.asarray(rec["sound_id"][j, 0])),
-                        "source_pos_start": np.asarray(rec["source_pos"][j, 0]).tolist(),
-                        "bytes": _folder_bytes(root / "episodes" / f"{index:06d}"),
+                        "sound_id": ep["sound_id"],
+                        "source_pos_start": ep["source_pos_start"],
+                        "bytes": _folder_bytes(path),
                     }
                 )
-                bar.advance()
-            meta["n_attempts"] = first + batch
+            meta["n_attempts"] = first + n_play
             _atomic_json(root / "dataset.json", meta)
     finally:
+        pool.shutdown(wait=True)
         bar.close()
     save_stats(root, compute_stats(root, meta["episodes"]))
     meta["complete"] = True
@@ -724,60 +806,161 @@ def collect(
     return root
 
 
+def default_segment_steps(episode_steps: int, target: int = 32) -> int:
+    """About ``target`` control steps per compiled segment, tiling ``episode_steps`` evenly."""
+    n_seg = -(-episode_steps // target)
+    return -(-episode_steps // n_seg)
+
+
 _COLLECT_CACHE: dict = {}
 
+#: Per-step fields a collection segment returns (besides ``done`` and ``success``).
+_REC_FIELDS = tuple(STEP_FIELDS) + ("sound_id",)
 
-def _build_collector(task, env_overrides, image_size, audio_rate_hz, episode_steps):
-    """The jitted, vmapped program that plays ``batch`` expert episodes through the pipeline."""
-    import jax.numpy as jnp
 
-    import envs
-    from envs import expert
-    from s2a2_jax.pipeline import ObsConfig, Pipeline
+class _Collector:
+    """The expert playing through the pipeline, compiled once per shape.
 
-    env = envs.make(task, **(env_overrides or {}))
-    pipe = Pipeline(env, obs_config=ObsConfig(image_size=image_size, audio_rate_hz=audio_rate_hz))
+    ``play(keys, episode_steps)`` yields ``(j, episode)`` for each key as its episode ends (in
+    any order when batched): ``episode["success"]`` and, for a success, ``length``, ``steps``
+    (the :data:`STEP_FIELDS` arrays, truncated to the episode), ``sound_id`` and
+    ``source_pos_start``.
+    """
 
-    ex = expert.make_expert(env)
+    def __init__(self, task, env_overrides, image_size, audio_rate_hz, segment_steps, batched=None):
+        import jax.numpy as jnp
 
-    def one(k):
-        # The expert acts on the pipeline's environment state inside the same scan (physics
-        # runs once); it is seeded as ``envs.expert.rollout`` seeds it, so the episode is the
-        # one ``expert.rollout(env, pipe.env_key(k))`` would play.
-        ps = pipe.reset(k)
-        es = ex.init(ps.env, jax.random.fold_in(pipe.env_key(k), 1))
+        import envs
+        from envs import expert
+        from s2a2_jax.pipeline import ObsConfig, Pipeline
 
-        def body(carry, _):
-            ps, es = carry
-            es_new, action = ex.act(es, ps.env)
-            live = ps.env.done <= 0
-            es_new = jax.tree.map(lambda a, b: jnp.where(live, a, b), es_new, es)
-            rec = {
-                "obs": ps.obs,
+        # On the CPU, vmapped MJX runs far slower than one environment per call (measured in
+        # benchmarks/env_throughput.py), so episodes are played one at a time there, one jitted
+        # control step per call: measured here (2-core CPU, 16 px) that compiles in about 60 s
+        # and runs about 35 ms per step, while a scanned segment (physics substeps unrolled,
+        # see ``ObsConfig.unroll_physics``) compiles in about 170 s for about 25 ms per step,
+        # which only pays beyond some 10,000 steps.
+        self.batched = jax.default_backend() != "cpu" if batched is None else bool(batched)
+        env = envs.make(task, **(env_overrides or {}))
+        obs_config = ObsConfig(
+            image_size=image_size,
+            audio_rate_hz=audio_rate_hz,
+            unroll_physics=None if self.batched else False,
+        )
+        pipe = Pipeline(env, obs_config=obs_config)
+        ex = expert.make_expert(env)
+        self.pipeline = pipe
+        self.segment_steps = int(segment_steps) if self.batched else 1
+
+        def init(k):
+            # The expert is seeded as ``envs.expert.rollout`` seeds it, so the episode is the one
+            # ``expert.rollout(env, pipe.env_key(k))`` would play (physics runs once, in the
+            # pipeline).
+            ps = pipe.reset(k)
+            return ps, ex.init(ps.env, jax.random.fold_in(pipe.env_key(k), 1))
+
+        def record(ps, action):
+            o = ps.obs
+            smap, smap_rng = quantize_frames(o["spatial_map"], channels_last=True)
+            spec, spec_rng = quantize_frames(o["spectrogram"], channels_last=False)
+            return {
+                "state": o["state"],
                 "action": action,
                 "source_pos": ps.env.info["source_pos"],
                 "source_active": ps.env.info["source_active"],
+                "rgb": o["rgb"],
+                "spatial_map": smap,
+                "spatial_map_range": smap_rng,
+                "spectrogram": spec,
+                "spectrogram_range": spec_rng,
                 "sound_id": ps.env.info["sound_id"],
-                "success": ps.env.metrics["success"],
-                "done": ps.env.done,
+                "success": ps.env.metrics["success"] > 0,
+                "done": ps.env.done > 0,
             }
+
+        def act(es, env_state):
+            es_new, action = ex.act(es, env_state)
+            live = env_state.done <= 0
+            return jax.tree.map(lambda a, b: jnp.where(live, a, b), es_new, es), action
+
+        def body(carry, _):  # one environment
+            ps, es = carry
+            es_new, action = act(es, ps.env)
+            rec = record(ps, action)
             ps, _ = pipe.step(ps, action)
             return (ps, es_new), rec
 
-        _, rec = jax.lax.scan(body, (ps, es), None, length=episode_steps)
-        return rec["action"], rec
+        def body_batch(carry, _):  # a batch in lock step, time-major records
+            ps, es = carry
+            es_new, action = jax.vmap(act)(es, ps.env)
+            rec = jax.vmap(record)(ps, action)
+            ps, _ = pipe.step_batch(ps, action)
+            return (ps, es_new), rec
 
-    if jax.default_backend() != "cpu":
-        return jax.jit(jax.vmap(one))
-    # On the CPU, vmapped MJX runs far slower than one environment per call (measured in
-    # benchmarks/env_throughput.py), so a batch is played one episode at a time there.
-    single = jax.jit(one)
+        def segment(carry):  # one environment, one control step (a length-1 time axis)
+            carry, rec = body(carry, None)
+            env_state = carry[0].env
+            rec = jax.tree.map(lambda x: x[None], rec)
+            return carry, rec, (env_state.done > 0, env_state.metrics["success"] > 0)
 
-    def sequential(keys):
-        outs = [single(keys[i]) for i in range(keys.shape[0])]
-        return jax.tree.map(lambda *x: jnp.stack(x), *outs)
+        def segment_batch(carry):
+            carry, rec = jax.lax.scan(body_batch, carry, None, length=self.segment_steps)
+            env_state = carry[0].env
+            rec = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rec)  # (B, S, ...)
+            return carry, rec, (env_state.done > 0, env_state.metrics["success"] > 0)
 
-    return sequential
+        if self.batched:
+            self._init = jax.jit(jax.vmap(init))
+            self._segment = jax.jit(segment_batch, donate_argnums=0)
+        else:
+            self._init = jax.jit(init)
+            self._segment = jax.jit(segment)
+
+    def play(self, keys, episode_steps: int):
+        if self.batched:
+            yield from self._play(keys, episode_steps, single=False)
+            return
+        for j in range(keys.shape[0]):
+            for _, ep in self._play(keys[j], episode_steps, single=True):
+                yield j, ep
+
+    def _play(self, keys, episode_steps: int, single: bool):
+        carry = self._init(keys)
+        n = 1 if single else int(keys.shape[0])
+        chunks: list[dict] = []
+        pending = set(range(n))
+        t = 0
+        while pending:
+            carry, rec, fin = self._segment(carry)
+            rec, fin = jax.device_get((rec, fin))
+            if single:
+                rec, fin = jax.tree.map(lambda x: np.asarray(x)[None], (rec, fin))
+            chunks.append(rec)
+            t += self.segment_steps
+            for j in sorted(pending):
+                if fin[0][j] or t >= episode_steps:
+                    pending.discard(j)
+                    yield j, self._episode(chunks, fin, j, episode_steps)
+
+    @staticmethod
+    def _episode(chunks, fin, j, episode_steps):
+        done = np.concatenate([c["done"][j] for c in chunks] + [fin[0][j : j + 1]])
+        success = np.concatenate([c["success"][j] for c in chunks] + [fin[1][j : j + 1]])
+        # Index t of the records is the state after t actions; the last entry is the state
+        # after the final segment. The episode ended at the first done state.
+        ended = np.where(done[: episode_steps + 1])[0]
+        if not len(ended) or not success[ended[0]]:
+            return {"success": False}
+        t_end = int(ended[0])
+        steps = {k: np.concatenate([c[k][j] for c in chunks])[:t_end] for k in STEP_FIELDS}
+        first = chunks[0]
+        return {
+            "success": True,
+            "length": t_end,
+            "steps": steps,
+            "sound_id": int(first["sound_id"][j, 0]),
+            "source_pos_start": np.asarray(first["source_pos"][j, 0]).tolist(),
+        }
 
 
 def _folder_bytes(d: Path) -> int:

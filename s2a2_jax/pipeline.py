@@ -15,7 +15,11 @@ never import each other (``envs`` and ``audio``). Per control step (30 Hz):
 The observation dict has the policy contract's keys: ``rgb`` uint8 (2, H, W, 3), ``spatial_map``
 float32 (H, W, n_arrays), ``spectrogram`` float32 (H, W), ``state`` float32 (9,).
 
-Everything is pure and jittable; ``jax.vmap`` ``reset`` over keys and ``step`` over states.
+Everything is pure and jittable; ``jax.vmap`` ``reset`` over keys and ``step`` over states, or
+use :meth:`Pipeline.step_batch` for a batch reset together (one audio ``lax.cond`` for the whole
+batch instead of a select that runs the front-end at every step). On the CPU the physics
+substeps are unrolled (``ObsConfig.unroll_physics``): XLA runs a substep scan nested in a scan
+over control steps about 50x slower there.
 
 Carried state per environment (:class:`PipelineState`, paper setup: 32 microphones, 1.0 s window,
 order-3 room, 224 px, 4 arrays): the microphone stream (1.0 s ring buffer 2.05 MB + reverberant
@@ -49,6 +53,11 @@ class ObsConfig:
         render: render the cameras (False leaves ``rgb`` zero, for audio-only studies / speed).
         sound_seed: seed of the synthesized sounds A and B.
         random_sound_offset: start each episode at a random point of the looped sound.
+        unroll_physics: run the control step's physics substeps as straight-line code instead
+            of the environment's substep ``lax.scan``. None: on the CPU only. Measured here
+            (2-core CPU, 7 substeps, solver 30/20): inside a ``lax.scan`` over control steps
+            (collection, evaluation) the nested substep scan costs about 200 ms per control
+            step, the unrolled substeps about 4 ms; one ``env.step`` per call costs about 5 ms.
     """
 
     image_size: int = 224
@@ -56,6 +65,7 @@ class ObsConfig:
     render: bool = True
     sound_seed: int = 0
     random_sound_offset: bool = True
+    unroll_physics: bool | None = None
 
     def __post_init__(self):
         if not (isinstance(self.image_size, int) and self.image_size >= 8):
@@ -146,6 +156,29 @@ class Pipeline:
 
     # -- pieces ------------------------------------------------------------------------------
 
+    @property
+    def unroll_physics(self) -> bool:
+        u = self.obs_config.unroll_physics
+        return jax.default_backend() == "cpu" if u is None else bool(u)
+
+    def env_step(self, env_state, action):
+        """``env.step``, with the physics substeps unrolled when :attr:`unroll_physics` is set.
+
+        The unrolled form reproduces ``env.step`` exactly (the same control clipping, the same
+        ``mjx.step`` sequence, the same bookkeeping: the environment's ``_control`` and
+        ``_finish``, which its own flat rollouts use too).
+        """
+        env = self.env
+        if not self.unroll_physics or not hasattr(env, "_finish"):
+            return env.step(env_state, action)
+        from mujoco import mjx
+
+        ctrl, bad = env._control(env_state, action)
+        d = env_state.data.replace(ctrl=ctrl)
+        for _ in range(env.n_substeps):
+            d = mjx.step(env.mjx_model, d)
+        return env._finish(env_state, d, bad)
+
     def _images(self, env_state) -> jax.Array:
         s = self.obs_config.image_size
         if self._render is None:
@@ -208,7 +241,7 @@ class Pipeline:
 
     def step(self, ps: PipelineState, action: jax.Array):
         """One control step. Returns ``(new_state, obs)``."""
-        env_state = self.env.step(ps.env, action)
+        env_state = self.env_step(ps.env, action)
         t = ps.t + 1
         k = self.obs_config.steps_per_audio_update
 
@@ -222,7 +255,43 @@ class Pipeline:
         stream, fe_state, feats = jax.lax.cond(
             t % k == 0, update, hold, (ps.stream, ps.frontend, ps.features)
         )
-        obs = self._obs(env_state, feats)
+        return self._advance(ps, env_state, t, stream, fe_state, feats, self._obs)
+
+    def step_batch(self, ps: PipelineState, actions: jax.Array):
+        """One control step of a batch of environments that run in lock step.
+
+        Equal to ``jax.vmap(self.step)`` for a batch reset together (every ``ps.t`` equal), but
+        the audio update runs only on update steps: under ``vmap`` the per-environment
+        ``lax.cond`` of :meth:`step` becomes a select that computes the front-end at every
+        control step (3x its cost at 10 Hz). Here one ``lax.cond`` on the shared step count
+        (``ps.t[0]``) wraps the vmapped update.
+
+        Args:
+            ps: a batched :class:`PipelineState` (leading axis B), all at the same step.
+            actions: (B, 9).
+
+        Returns:
+            ``(new_state, obs)`` with leading axis B.
+        """
+        env_state = jax.vmap(self.env_step)(ps.env, actions)
+        t = ps.t + 1
+        k = self.obs_config.steps_per_audio_update
+
+        def update(args):
+            stream, fe, _feats = args
+            return jax.vmap(self._audio_update)(stream, fe, env_state, t // k, ps.sound_offset)
+
+        def hold(args):
+            return args
+
+        stream, fe_state, feats = jax.lax.cond(
+            t[0] % k == 0, update, hold, (ps.stream, ps.frontend, ps.features)
+        )
+        return self._advance(ps, env_state, t, stream, fe_state, feats, jax.vmap(self._obs))
+
+    @staticmethod
+    def _advance(ps, env_state, t, stream, fe_state, feats, obs_fn):
+        obs = obs_fn(env_state, feats)
         new = PipelineState(
             env=env_state,
             stream=stream,

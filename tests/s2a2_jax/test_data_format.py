@@ -15,8 +15,9 @@ def _episode(rng, t, size=8):
         "source_pos": rng.normal(size=(t, 3)).astype(np.float32),
         "source_active": rng.random(t) > 0.5,
         "rgb": rng.integers(0, 256, size=(t, 2, size, size, 3), dtype=np.uint8),
-        "spatial_map": rng.integers(0, 256, size=(t, size, size, 4), dtype=np.uint8),
-        "spectrogram": rng.integers(0, 256, size=(t, size, size), dtype=np.uint8),
+        # Float features in the pipeline's units (the simulation map peaks near 0.003).
+        "spatial_map": (3e-3 * rng.random((t, size, size, 4))).astype(np.float32),
+        "spectrogram": rng.random((t, size, size)).astype(np.float32),
     }
 
 
@@ -62,13 +63,39 @@ def test_dataset_roundtrip(tmp_path):
     assert len(ds) == 2
     got = ds.episode(1)
     np.testing.assert_array_equal(got["rgb"], eps[1]["rgb"])
-    np.testing.assert_allclose(got["spatial_map"], eps[1]["spatial_map"] / 255.0, atol=1e-7)
+    # Features come back in their own units, to half a quantization step of each frame's range.
+    for name, axes in (("spatial_map", (1, 2)), ("spectrogram", (1, 2))):
+        want = eps[1][name]
+        span = want.max(axis=axes, keepdims=True) - want.min(axis=axes, keepdims=True)
+        assert got[name].dtype == np.float32 and got[name].shape == want.shape
+        assert np.all(np.abs(got[name] - want) <= span / 510 * 1.001 + 1e-9), name
     np.testing.assert_array_equal(got["action"], eps[1]["action"])
     allstate = np.concatenate([e["state"] for e in eps])
     np.testing.assert_allclose(ds.stats["state"]["mean"], allstate.mean(0), rtol=1e-5)
     np.testing.assert_allclose(
         ds.stats["actions"]["max"], np.concatenate([e["action"] for e in eps]).max(0)
     )
+
+
+def test_quantize_frames_roundtrip_and_uint8_without_range_fails(tmp_path):
+    rng = np.random.default_rng(2)
+    x = (2e-3 * rng.random((3, 5, 6, 4)) + 1e-4).astype(np.float32)
+    x[1, ..., 2] = 7e-4  # a constant channel
+    q, r = data.quantize_frames(x, channels_last=True)
+    assert q.dtype == np.uint8 and r.shape == (3, 4, 2)
+    np.testing.assert_array_equal(r[..., 0], x.min(axis=(1, 2)))
+    np.testing.assert_array_equal(r[..., 1], x.max(axis=(1, 2)))
+    back = data.dequantize_frames(q, r, channels_last=True)
+    span = r[..., 1] - r[..., 0]
+    assert np.all(np.abs(back - x) <= span[:, None, None, :] / 510 * 1.001 + 1e-12)
+    np.testing.assert_array_equal(back[1, ..., 2], np.float32(7e-4))
+    # Every frame's maximum stays where it was (what the peak picking needs).
+    flat = lambda a: a.sum(-1).reshape(3, -1).argmax(-1)  # noqa: E731
+    np.testing.assert_array_equal(flat(back), flat(x))
+    ep = _episode(rng, 2)
+    ep["spatial_map"] = np.zeros((2, 8, 8, 4), np.uint8)
+    with pytest.raises(ValueError, match="spatial_map_range is missing"):
+        data.write_episode(tmp_path / "ds", 0, ep)
 
 
 def test_truncated_chunk_fails_naming_file(tmp_path):

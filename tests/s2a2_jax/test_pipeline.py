@@ -14,7 +14,8 @@ N_STEPS = 36  # 1.2 s: the 1.0 s window fills after 30 control steps
 @pytest.fixture(scope="module")
 def rollout():
     env = envs.make("localization")
-    pipe = Pipeline(env, obs_config=ObsConfig(image_size=16))
+    # Substeps as a scan: unrolling them compiles longer than this short rollout runs.
+    pipe = Pipeline(env, obs_config=ObsConfig(image_size=16, unroll_physics=False))
     key = jax.random.key(3)
     ps0 = jax.jit(pipe.reset)(key)
     hold = jnp.tile(ps0.env.data.qpos[:9], (N_STEPS, 1))  # hold the start pose
