@@ -5,8 +5,10 @@ at every inference the policy's intermediate-layer and final-layer features (eac
 sequence axis; the layers per policy are the paper's, implemented by each model's ``latents``
 method) are stored with the episode's success, the sounding object's y coordinate and the sound
 type. Each set is embedded with t-SNE (2-D, PCA initialization, automatic learning rate, fixed
-seed) and drawn three times, coloured by each label, into ``<run>/tsne.png``; the points and labels
-go to ``<run>/latents.npz``.
+seed) and drawn coloured by each label (success, with failed episodes' points shaded by episode
+progress; source y; sound type) into ``<run>/tsne.png`` (the paper's layout: rows labels, columns
+layers) and one ``<run>/tsne_<label>.png`` per label; the points, labels and embeddings go to
+``<run>/latents.npz``.
 """
 
 from __future__ import annotations
@@ -64,53 +66,104 @@ def tsne(x: np.ndarray, seed: int = 0) -> np.ndarray:
     ).fit_transform(x)
 
 
-def plot(points: dict[str, np.ndarray], emb: dict[str, np.ndarray], path: Path, title: str) -> Path:
-    """Rows: intermediate, final layer; columns: success, source y, sound type."""
+LABELS = ("success", "source_y", "sound_id")
+"""The labels each embedding is coloured by (the paper's Appendix B rows)."""
+LAYERS = ("intermediate", "final")
+
+
+def _draw(ax, fig, e: np.ndarray, points: dict[str, np.ndarray], label: str) -> None:
+    """One scatter of the embedding ``e`` (M, 2) coloured by ``label``."""
+    if label == "success":
+        # Successful points blue; failed ones blue -> white -> red along the episode.
+        ok = points["success"].astype(bool)
+        ax.scatter(e[ok, 0], e[ok, 1], s=4, c="tab:blue", label="success")
+        if (~ok).any():
+            sc = ax.scatter(
+                e[~ok, 0],
+                e[~ok, 1],
+                s=4,
+                c=points["progress"][~ok],
+                cmap="bwr",
+                vmin=0,
+                vmax=1,
+                label="failure (colour: episode progress)",
+            )
+            fig.colorbar(sc, ax=ax, fraction=0.04)
+        ax.legend(fontsize=7, loc="best")
+    elif label == "source_y":
+        sc = ax.scatter(e[:, 0], e[:, 1], s=4, c=points["source_y"], cmap="viridis")
+        fig.colorbar(sc, ax=ax, fraction=0.04, label="sounding object y (m)")
+    else:
+        for sid, col, name in ((0, "tab:orange", "sound A"), (1, "tab:blue", "sound B")):
+            m = points["sound_id"] == sid
+            if m.any():
+                ax.scatter(e[m, 0], e[m, 1], s=4, c=col, label=name)
+        ax.legend(fontsize=7)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+_TITLES = {"success": "success", "source_y": "source position", "sound_id": "sound type"}
+
+
+def plot(
+    points: dict[str, np.ndarray],
+    emb: dict[str, np.ndarray],
+    path: Path,
+    title: str,
+    labels: tuple[str, ...] = LABELS,
+) -> Path:
+    """The paper's Appendix B layout: rows = labels, columns = intermediate and final layer.
+
+    Sound A is orange and sound B blue, as in the paper's Fig. 4.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 3, figsize=(13, 8))
-    for r, layer in enumerate(("intermediate", "final")):
-        e = emb[layer]
-        # Success: successful points blue; failed ones blue -> white -> red along the episode.
-        ax = axes[r, 0]
-        ok = points["success"].astype(bool)
-        ax.scatter(e[ok, 0], e[ok, 1], s=4, c="tab:blue", label="success")
-        sc = ax.scatter(
-            e[~ok, 0],
-            e[~ok, 1],
-            s=4,
-            c=points["progress"][~ok],
-            cmap="bwr",
-            vmin=0,
-            vmax=1,
-            label="failure (colour: episode progress)",
-        )
-        if (~ok).any():
-            fig.colorbar(sc, ax=ax, fraction=0.04)
-        ax.legend(fontsize=7, loc="best")
-        ax.set_title(f"{layer}: success")
-        ax = axes[r, 1]
-        sc = ax.scatter(e[:, 0], e[:, 1], s=4, c=points["source_y"], cmap="viridis")
-        fig.colorbar(sc, ax=ax, fraction=0.04, label="sounding object y (m)")
-        ax.set_title(f"{layer}: source position")
-        ax = axes[r, 2]
-        for sid, col, name in ((0, "tab:orange", "sound A"), (1, "tab:green", "sound B")):
-            m = points["sound_id"] == sid
-            if m.any():
-                ax.scatter(e[m, 0], e[m, 1], s=4, c=col, label=name)
-        ax.legend(fontsize=7)
-        ax.set_title(f"{layer}: sound type")
-        for ax in axes[r]:
-            ax.set_xticks([])
-            ax.set_yticks([])
+    for lab in labels:
+        if lab not in LABELS:
+            raise ValueError(f"unknown label {lab!r}; valid: {list(LABELS)}")
+    fig, axes = plt.subplots(len(labels), 2, figsize=(9, 3.6 * len(labels)), squeeze=False)
+    for r, lab in enumerate(labels):
+        for c, layer in enumerate(LAYERS):
+            _draw(axes[r, c], fig, emb[layer], points, lab)
+            axes[r, c].set_title(f"{layer}: {_TITLES[lab]}")
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    fig.savefig(tmp, dpi=110)
     plt.close(fig)
+    tmp.replace(path)
     return path
+
+
+def analyze_result(result, out: Path, title: str, seed: int = 0, max_points: int = 4000) -> dict:
+    """t-SNE of an evaluation's latents: writes the points, labels and embeddings to
+    ``out/latents.npz``, all labels to ``out/tsne.png`` and one figure per label to
+    ``out/tsne_<label>.png``.
+
+    Returns:
+        ``{"points", "success_rate", "npz", "plot", "plots"}``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pts = collect_latents(result, max_points=max_points, seed=seed)
+    emb = {k: tsne(pts[k], seed=seed) for k in LAYERS}
+    npz = out / "latents.npz"
+    tmp = out / "latents.tmp.npz"
+    np.savez(tmp, **pts, **{f"tsne_{k}": v for k, v in emb.items()})
+    tmp.replace(npz)
+    png = plot(pts, emb, out / "tsne.png", title)
+    per_label = [plot(pts, emb, out / f"tsne_{lab}.png", title, (lab,)) for lab in LABELS]
+    return {
+        "points": int(len(pts["final"])),
+        "success_rate": float(result.success_rate),
+        "npz": str(npz),
+        "plot": str(png),
+        "plots": [str(p) for p in per_label],
+    }
 
 
 def run(cfg) -> dict:
@@ -141,16 +194,9 @@ def run(cfg) -> dict:
         n_steps=cfg.episode_steps,
         record_latents=True,
     )
-    pts = collect_latents(res, seed=cfg.seed)
-    emb = {k: tsne(pts[k], seed=cfg.seed) for k in ("intermediate", "final")}
-    np.savez(out / "latents.npz", **pts, **{f"tsne_{k}": v for k, v in emb.items()})
-    png = plot(pts, emb, out / "tsne.png", f"{cfg.task} / {cfg.policy} / {cfg.condition}")
-    info = {
-        "points": int(len(pts["final"])),
-        "success_rate": res.success_rate,
-        "seconds": time.perf_counter() - t0,
-        "plot": str(png),
-    }
+    title = f"{cfg.task} / {cfg.policy} / {cfg.condition}"
+    info = analyze_result(res, out, title, seed=cfg.seed)
+    info["seconds"] = time.perf_counter() - t0
     (out / "analyze.json").write_text(json.dumps(info, indent=1))
-    _console().print(f"[green]t-SNE[/] of {info['points']} inferences -> {png}")
+    _console().print(f"[green]t-SNE[/] of {info['points']} inferences -> {info['plot']}")
     return info

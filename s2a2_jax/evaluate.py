@@ -148,13 +148,20 @@ def make_rollout(
                     "spatial_map": obs["spatial_map"][:n_video],
                 }
             if record_latents:
-                lat = model.latents(ws.obs_hist, key)
+                # Same history and key as the re-plan of this step: the features of the chunk
+                # being executed. Computed only at re-planning steps (zeros elsewhere).
+                latents = lambda: model.latents(ws.obs_hist, key)
+                idx = getattr(ws, "idx", None)
+                if idx is None:  # temporal ensembling: a new chunk every step
+                    lat, replanned = latents(), jnp.ones((n,), bool)
+                else:
+                    zeros = lambda: jax.tree.map(
+                        lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(latents)
+                    )
+                    lat = jax.lax.cond(idx == 1, latents, zeros)
+                    replanned = jnp.broadcast_to(idx == 1, (n,))
                 frames["latent_intermediate"] = lat["intermediate"]
                 frames["latent_final"] = lat["final"]
-                idx = getattr(ws, "idx", None)
-                replanned = (
-                    jnp.ones((n,), bool) if idx is None else jnp.broadcast_to(idx == 1, (n,))
-                )
                 frames["replanned"] = replanned
                 frames["alive"] = ~(done & ~first)
             return (ps, ws, done, success, t_done), frames
