@@ -7,8 +7,11 @@ most (the phase where the expert first saw the object leave the hand, else the p
 when the episode ended). Reference in the same run: MuJoCo's C engine replays the same actions
 on the same initial states (success agreement and episodes/s ratio).
 
-Usage (CPU, quick):   python benchmarks/expert_success.py --episodes 4 --batch 2
-Usage (GPU, paper):   python benchmarks/expert_success.py --episodes 256 --batch 256
+On the CPU episodes run one per jitted call (``--mode one``, what ``auto`` picks there): vmapped
+MJX and loops nested around the physics loop run far slower on the CPU.
+
+Usage (CPU, quick):   python benchmarks/expert_success.py --episodes 4
+Usage (GPU, paper):   python benchmarks/expert_success.py --episodes 200 --batch 200 --mode vmap
 """
 
 from __future__ import annotations
@@ -168,8 +171,8 @@ def main(argv=None):
     p.add_argument(
         "--mode",
         default="auto",
-        choices=["auto", "vmap", "map"],
-        help="vmap (GPU) or lax.map (CPU); auto picks by backend",
+        choices=["auto", "vmap", "map", "one"],
+        help="vmap (GPU), map (lax.map) or one (one episode per call, CPU); auto: by backend",
     )
     p.add_argument("--n-steps", type=int, default=700, help="control steps per episode")
     p.add_argument("--seed", type=int, default=0)
@@ -183,6 +186,7 @@ def main(argv=None):
     p.add_argument(
         "--ls-iterations", type=int, default=None, help="override TaskConfig.ls_iterations"
     )
+    p.add_argument("--tag", default="", help="suffix of the JSON file name (results/<name>_<tag>)")
     args = p.parse_args(argv)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     for t in tasks:
@@ -194,7 +198,7 @@ def main(argv=None):
     batch = min(batch, args.episodes)
     mode = args.mode
     if mode == "auto":
-        mode = "map" if jax.default_backend() == "cpu" else "vmap"
+        mode = "one" if jax.default_backend() == "cpu" else "vmap"
 
     overrides = {}
     if args.iterations is not None:
@@ -208,8 +212,16 @@ def main(argv=None):
         )
         r["env_overrides"] = overrides
         results.append(r)
+        hist = r["steps_to_success"]["histogram_50"]
+        dist = ", ".join(
+            f"{50 * i * r['ctrl_dt_s']:.1f}-{50 * (i + 1) * r['ctrl_dt_s']:.1f}s: {c}"
+            for i, c in enumerate(hist)
+            if c
+        )
         print(
-            f"{t}: success {r['success_rate']:.3f}, failed phases {r['failed_phases']}", flush=True
+            f"{t}: success {r['success_rate']:.3f} of {r['episodes']}, failed phases "
+            f"{r['failed_phases'] or '-'}; time to success {dist or '-'}",
+            flush=True,
         )
 
     rows = []
@@ -254,6 +266,8 @@ def main(argv=None):
     name = "expert_success" + (
         "" if not overrides else f"_it{args.iterations}_ls{args.ls_iterations}"
     )
+    if args.tag:
+        name += f"_{args.tag}"
     write_json(name, {"args": vars(args), "device": device_info(), "results": results})
 
 

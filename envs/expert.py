@@ -30,7 +30,8 @@ What the expert knows, per task (its *choices* are ones a listener could make):
   puts the object back where it was and does the same with the other one. It never goes straight
   to the sounding object.
 
-``rollout(env, key, n_steps)`` runs one episode in one ``lax.scan`` (jit it, vmap it over keys).
+``rollout(env, key, n_steps)`` runs one episode in one flat ``lax.scan`` over physics steps (jit
+it, vmap it over keys; on the CPU call it once per episode: ``batch_rollout(batch="one")``).
 ``env.reset(key)`` uses exactly the given key, so the actions can be replayed from
 ``env.reset(key)`` (``s2a2_jax.data`` does this); the expert's own randomness comes from
 ``fold_in(key, 1)``.
@@ -486,7 +487,12 @@ def _expert_for(env, config: ExpertConfig | None) -> Expert:
 def rollout(
     env, key: jax.Array, n_steps: int = 700, config: ExpertConfig | None = None
 ) -> dict[str, Any]:
-    """One expert episode, as one ``lax.scan`` over control steps (jittable, vmappable over keys).
+    """One expert episode, as one flat ``lax.scan`` over physics steps (jittable, vmappable).
+
+    The expert acts on the first physics substep of each control step and the env's bookkeeping
+    runs on the last, so the episode equals ``env.step`` applied once per action; a single loop
+    around MJX's solver loop runs much faster on the CPU than a control-step loop around the
+    substep loop (see ``envs.tasks.rollout_one``).
 
     The env is reset with exactly ``key`` (so ``env.reset(key)`` and the returned actions replay
     the episode); the expert's choices use ``fold_in(key, 1)``. The scan always runs ``n_steps``
@@ -522,21 +528,35 @@ def rollout(
     n_steps = int(n_steps)
     if n_steps < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    from mujoco import mjx
+
     ex = _expert_for(env, config)
     state0 = env.reset(key)
     es0 = ex.init(state0, jax.random.fold_in(key, 1))
+    n_sub = int(env.n_substeps)
+    select = lambda c, a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
 
-    def body(carry, _):
-        state, es = carry
-        es_new, action = ex.act(es, state)
+    # ONE flat scan over physics steps (XLA on CPU runs a control-step scan around the substep
+    # scan around MJX's solver loop far slower per physics step; see envs.tasks.rollout_one).
+    # The expert acts on the first substep of each control step; the env's bookkeeping
+    # (``env._finish``) is kept on the last one, so the result equals ``env.step`` per action.
+    def body(carry, k):
+        state, es, data, action, bad, phase = carry
+        first, last = k == 0, k == n_sub - 1
+        phase = jnp.where(first, es.phase, phase)  # the phase that chose this step's action
+        es_new, a_new = ex.act(es, state)
         live = state.done <= 0
         # Freeze the expert too once the episode has ended (keeps the phase of the ending).
-        es_new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), es_new, es)
-        nstate = env.step(state, action)
+        es_next = select(first & live, es_new, es)
+        action = jnp.where(first, a_new, action)
+        ctrl, b_new = env._control(state, action)
+        bad = jnp.where(first, b_new, bad)
+        data = mjx.step(env.mjx_model, data.replace(ctrl=ctrl))
+        nstate = env._finish(state, data, bad)
         rec = {
             "obs": state.obs,
             "actions": action,
-            "phase": es.phase,
+            "phase": phase,
             "source_pos": state.info["source_pos"],
             "source_active": jnp.asarray(state.info["source_active"], bool),
             "sound_id": state.info["sound_id"],
@@ -544,9 +564,16 @@ def rollout(
             "done": nstate.done > 0,
             "reward": nstate.reward,
         }
-        return (nstate, es_new), rec
+        state = select(last, nstate, state)
+        data = select(last, nstate.data, data)
+        return (state, es_next, data, action, bad, phase), rec
 
-    (state, es), traj = jax.lax.scan(body, (state0, es0), None, length=n_steps)
+    ks = jnp.tile(jnp.arange(n_sub, dtype=jnp.int32), n_steps)
+    init = (state0, es0, state0.data, jnp.zeros((9,), jnp.float32), jnp.zeros((), bool), es0.phase)
+    (state, es, *_), traj = jax.lax.scan(body, init, ks)
+    # Every field is constant within a control step except the "after" ones (done, reward),
+    # which are final on its last substep.
+    traj = jax.tree_util.tree_map(lambda x: x[n_sub - 1 :: n_sub], traj)
     m = state.metrics
     success = m["success"] > 0
     done = traj["done"]
@@ -578,21 +605,33 @@ def batch_rollout(
     config: ExpertConfig | None = None,
     batch: str = "vmap",
 ) -> dict[str, Any]:
-    """``rollout`` over (B,) keys in one jitted program, cached per (env, n_steps, config, batch).
+    """``rollout`` over (B,) keys, cached per (env, n_steps, config, batch).
 
     Args:
-        batch: ``"vmap"`` (lock step, the fast choice on GPU) or ``"map"`` (``lax.map``, one
-            episode after the other inside the program: the fast choice on CPU).
+        batch: ``"vmap"`` (one jitted program, all episodes in lock step: the fast choice on
+            GPU), ``"map"`` (one jitted program, ``lax.map``: episodes one after the other inside
+            it) or ``"one"`` (one jitted single-episode program called once per key: the fast
+            choice on CPU, where vmapped MJX and loops nested around the physics loop run slowly).
 
     Returns:
         The ``rollout`` dict with a leading batch axis B on every leaf.
     """
-    if batch not in ("vmap", "map"):
-        raise ValueError(f"batch must be 'vmap' or 'map', got {batch!r}")
+    if batch not in ("vmap", "map", "one"):
+        raise ValueError(f"batch must be 'vmap', 'map' or 'one', got {batch!r}")
     ck = (id(env), int(n_steps), config, batch)
     fn = _JIT.get(ck)
     if fn is None:
         one = lambda k: rollout(env, k, n_steps, config)
-        fn = jax.jit(jax.vmap(one) if batch == "vmap" else (lambda ks: jax.lax.map(one, ks)))
+        if batch == "vmap":
+            fn = jax.jit(jax.vmap(one))
+        elif batch == "map":
+            fn = jax.jit(lambda ks: jax.lax.map(one, ks))
+        else:
+            single = jax.jit(one)
+
+            def fn(ks):
+                outs = [single(ks[i]) for i in range(ks.shape[0])]
+                return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *outs)
+
         _JIT[ck] = fn
     return fn(keys)

@@ -40,10 +40,19 @@
                 <joint type="slide" range="0 0.04" armature="0.1" damping="5"/>
                 <position kp="300" kv="20" forcerange="-100 100" ctrlrange="0 0.04"/>
             </default>
-            <!-- Finger pads: contype 4 (robot), collide with objects (conaffinity bit 4). -->
+            <!-- Finger pads: contype 4 (robot), collide with objects (conaffinity bit 4).
+                 solimp 0.95 0.99 (not the 0.99 0.995 of the objects and the table): a cube squeezed
+                 between two position-servoed pads is a stiff closed loop, and a nearly hard
+                 contact (impedance d near 1, regulariser R ~ (1 - d) / d) makes every error of
+                 an unconverged solver step a large force error. MJX stops after `iterations`
+                 Newton steps in float32; with d = 0.99 it ejected the held cube in about half of
+                 the expert's episodes at iterations 5 / ls_iterations 8 (penetration spikes of
+                 1-4 mm, then the cube spun out of the grasp), while MuJoCo C (float64) held it.
+                 With d = 0.95 at the pads (priority 1: their parameters govern pad contacts) MJX
+                 holds every grasp at 5 / 8; penetration stays about 0.1 mm. -->
             <default class="pad">
                 <geom type="box" contype="4" conaffinity="0" group="0" condim="3" friction="1 0.005 0.0001"
-                      solref="0.01 1" solimp="0.99 0.995 0.001" density="0" priority="1"/>
+                      solref="0.01 1" solimp="0.95 0.99 0.001" density="0" priority="1"/>
             </default>
         </default>
     </default>

@@ -36,8 +36,13 @@
             <geom contype="0" conaffinity="0" group="2" density="0"/>
         </default>
         <default class="object">
+            <!-- solimp 0.95 0.99 as at the finger pads (panda.xml says why): with the table's and
+                 walls' 0.99 0.995 MuJoCo averages the two (about 0.97 0.9925 on object-table
+                 contacts). Nearly hard object contacts let MJX's few solver iterations jolt a
+                 resting object (0.1 mm dips, read as exploratory "sound") whenever another
+                 contact set changes, e.g. when the other object leaves the table. -->
             <geom type="box" size="0.02 0.02 0.02" mass="0.1" contype="2" conaffinity="7" group="0"
-                  condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.99 0.995 0.001"/>
+                  condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.95 0.99 0.001"/>
         </default>
     </default>
 

@@ -1,11 +1,12 @@
 """Tests of the scripted experts (envs/expert.py).
 
-Fast tests drive the expert's decision logic on real reset states (one small compiled program);
-the slow ones run complete MJX episodes on the CPU (one compiled rollout per task, ``lax.map``
-over a few keys) and require every episode to succeed.
+Fast tests drive the expert's decision logic on real reset states (small compiled programs).
+The slow ones run complete expert episodes on the environment's own MJX physics at its default
+solver settings, on the CPU: one compiled single-episode program per task, called once per
+episode (``batch_rollout(batch="one")``, the fast way on CPU), episodes just long enough for the
+expert's phases. Every episode must succeed, and MuJoCo C, replaying the episode's actions from
+the same initial state on the same model, must reach the same outcome (the engines agree).
 """
-
-import os
 
 import jax
 import jax.numpy as jnp
@@ -13,19 +14,11 @@ import numpy as np
 import pytest
 
 import envs
-from envs import expert, scene
+from envs import expert, scene, tasks
 
-_MJX_GRASP = pytest.mark.skipif(
-    os.environ.get("S2A2_MJX_EXPERT_TESTS") != "1",
-    reason="MJX episodes need the env's solver at iterations=30, ls_iterations=20 (the default 5/8 "
-    "drops or ejects the grasped cube in about half of the episodes) and 2-3 min of CPU compile "
-    "per task, beyond this file's CI share; set S2A2_MJX_EXPERT_TESTS=1 to run them. The expert "
-    "is checked on MuJoCo C physics of the same model below.",
-)
-#: Env overrides for MJX expert episodes (see _MJX_GRASP).
-MJX_SOLVER = {"iterations": 30, "ls_iterations": 20}
-
-N_STEPS = {"localization": 330, "identification": 330, "li": 330, "exploratory": 700}
+#: Control steps per episode: the expert's phases take 9.4 s (282 steps) for a pick and place,
+#: 20 s (600 steps) for exploratory when the first object is silent; plus a margin.
+N_STEPS = {"localization": 310, "identification": 310, "li": 310, "exploratory": 630}
 
 
 @pytest.fixture(scope="module")
@@ -93,110 +86,62 @@ def test_decisions_and_speed_limits(explo):
     assert 0 <= float(a[7]) <= scene.FINGER_MAX_M
 
 
-def _run_on_mujoco_c(env, ex, act, key, n_steps):
-    """One episode: the JAX expert (``ex.act``) driving MuJoCo C's physics of the same model.
+def _c_replay(env, s, actions):
+    """MuJoCo C replays (T, 9) actions from the reset State ``s`` (numpy leaves, one env).
 
-    The env's reset state is copied into MuJoCo C; per control step the expert sees the same
-    observation and info the MJX env would give (object poses, exploratory emission rule) and
-    the episode ends as ``envs.tasks`` defines it. Returns (success, steps, phases, first, target,
-    source_active per step, phase per step).
+    Returns (success, failure, steps): the episode's end as ``envs.tasks`` defines it (an object
+    resting on a box floor: success if it is the target in the target box).
     """
     import mujoco
 
-    from envs.base import State
-
-    s = jax.jit(env.reset)(key)
-    info = jax.device_get(s.info)
-    m, ids = env.mj_model, env.ids
+    m, ids, info = env.mj_model, env.ids, s.info
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(s.data.qpos)
     d.ctrl[:] = np.asarray(s.data.ctrl)
     mujoco.mj_forward(m, d)
-    es = ex.init(s, jax.random.fold_in(key, 1))
-    first, target, tbox = int(es.obj), int(info["target_object"]), int(info["target_box"])
+    target, tbox = int(info["target_object"]), int(info["target_box"])
     box = np.asarray(info["box_pos"])
+    lo, hi = np.asarray(scene.ACTION_LOW), np.asarray(scene.ACTION_HIGH)
     prev = np.stack([d.xpos[b] for b in ids.obj_body])
-    active = not env.spec.exploratory
-    phases, actives = [], []
-    for t in range(n_steps):
-        pos = np.stack([d.xpos[b] for b in ids.obj_body])
-        obs = np.r_[d.site_xpos[ids.ee_site], d.xquat[ids.hand_body], d.qpos[list(ids.finger_qpos)]]
-        inf = dict(info, object_pos=pos.astype(np.float32), source_active=np.asarray(active))
-        inf["object_quat"] = np.stack([d.xquat[b] for b in ids.obj_body]).astype(np.float32)
-        st = State(None, {"state": obs.astype(np.float32)}, 0.0, 0.0, {}, inf)
-        phases.append(int(es.phase))
-        actives.append(bool(active))
-        es, a = act(es, st)
-        d.ctrl[:] = np.asarray(a)
+    for t, a in enumerate(np.asarray(actions)):
+        d.ctrl[:] = np.clip(a, lo, hi)
         for _ in range(env.n_substeps):
             mujoco.mj_step(m, d)
         pos = np.stack([d.xpos[b] for b in ids.obj_body])
         speed = np.linalg.norm(pos - prev, axis=-1) / env.ctrl_dt
         prev = pos
-        active = bool(speed[target] > env.config.explore_speed_threshold_m_s) or not (
-            env.spec.exploratory
-        )
         rel = pos[:, None, :] - box[None]
         inside = np.all(np.abs(rel[..., :2]) < scene.BOX_INNER_HALF_M, -1)
         inside &= rel[..., 2] < scene.OBJECT_HALF_SIZE_M + 0.01
         inside &= (speed < env.config.rest_speed_m_s)[:, None]
         if inside.any():
-            return bool(inside[target, tbox]), t + 1, phases, first, target, actives
-    return False, n_steps, phases, first, target, actives
+            ok = bool(inside[target, tbox])
+            return ok, not ok, t + 1
+    return False, False, len(actions)
 
 
-def _phase_names(phases):
-    seen = [p for j, p in enumerate(phases) if j == 0 or p != phases[j - 1]]
-    return [expert.PHASE_NAMES[p] for p in seen]
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("task", ["localization", "identification", "li"])
-def test_expert_succeeds_on_mujoco_c(task):
-    env = envs.make(task)
+def _pick_keys(env, want, n=32, seed=11):
+    """Keys whose reset / expert choice satisfy each predicate in ``want`` (one key each)."""
     ex = expert.make_expert(env)
-    act = jax.jit(ex.act)
-    for i in range(2):
-        ok, n, phases, *_ = _run_on_mujoco_c(env, ex, act, jax.random.key(100 + i), 700)
-        names = _phase_names(phases)
-        assert ok, f"{task} episode {i} failed after {n} steps; phases {names}"
-        assert names[:4] == ["approach", "descend", "grasp", "lift"]
-        assert "carry" in names and "shake" not in names and "place" not in names
-
-
-@pytest.mark.slow
-def test_exploratory_both_branches_on_mujoco_c(explo):
-    env, ex = explo
-    act = jax.jit(ex.act)
-    keys = jax.random.split(jax.random.key(5), 32)
+    keys = jax.random.split(jax.random.key(seed), n)
 
     @jax.jit
     @jax.vmap
-    def branch(k):
+    def facts(k):
         s = env.reset(k)
-        return ex.init(s, jax.random.fold_in(k, 1)).obj == s.info["target_object"]
+        first = ex.init(s, jax.random.fold_in(k, 1)).obj
+        return s.info["target_object"], s.info["target_box"], first
 
-    b = np.asarray(branch(keys))
-    for want_sounding in (True, False):
-        key = keys[int(np.argmax(b == want_sounding))]
-        ok, n, phases, first, target, actives = _run_on_mujoco_c(env, ex, act, key, 700)
-        names = _phase_names(phases)
-        assert (first == target) == want_sounding
-        assert ok, f"exploratory (first sounding={want_sounding}) failed at {n}: {names}"
-        ph, actives = np.asarray(phases), np.asarray(actives)
-        if want_sounding:
-            assert names.count("shake") == 1 and "place" not in names
-            assert actives[ph == expert.SHAKE].any()  # it heard the shaken object
-        else:
-            assert names.count("shake") == 2 and names.count("place") == 1
-            assert names.index("place") < names.index("carry")
-            first_shake = (ph == expert.SHAKE) & (
-                np.arange(len(ph)) < np.argmax(ph == expert.PLACE)
-            )
-            assert not actives[first_shake].any()  # the first object really was silent
+    target, box, first = jax.device_get(facts(keys))
+    chosen = []
+    for pred in want:
+        ok = np.flatnonzero(pred(target, box, first))
+        assert len(ok), "no key satisfies the episode choice"
+        chosen.append(keys[int(ok[0])])
+    return jnp.stack(chosen)
 
 
-def _check_episode(o, i, task, n_steps):
+def _check_episode(env, o, i, keys, task, n_steps):
     assert o["actions"].shape[1:] == (n_steps, 9)
     assert o["phase"].shape[1:] == (n_steps,)
     assert o["obs"]["state"].shape[1:] == (n_steps, 9)
@@ -209,51 +154,60 @@ def _check_episode(o, i, task, n_steps):
     n = int(o["length"][i])
     assert int(o["success_step"][i]) == n and int(o["fail_phase"][i]) == -1
     assert bool(o["done"][i, n - 1]) and not bool(o["done"][i, n - 2])
+    assert float(o["reward"][i, n - 1]) == 1.0 and float(o["reward"][i].sum()) == 1.0
     # Smooth joint targets: per-step changes within the Panda's speed limits while live.
     dq = np.abs(np.diff(o["actions"][i, :n, :7], axis=0))
     limit = np.asarray(expert.PANDA_MAX_JOINT_SPEED) / 30.0
     assert np.all(dq <= limit + 1e-5)
     phases = o["phase"][i, :n]
     seen = [p for j, p in enumerate(phases) if j == 0 or p != phases[j - 1]]
-    assert [expert.PHASE_NAMES[p] for p in seen[:3]] == ["approach", "descend", "grasp"]
-    assert expert.RELEASE in seen or expert.LOWER in seen
-    return [expert.PHASE_NAMES[p] for p in seen]
+    names = [expert.PHASE_NAMES[p] for p in seen]
+    assert names[:4] == ["approach", "descend", "grasp", "lift"]
+    assert names[-2:] in (["lower", "release"], ["release", "retreat"]), names
+    # MuJoCo C on the same model and actions ends the same way (within a few steps).
+    # (MuJoCo C may need a few more steps for the cube to come to rest: hold the last action.)
+    s0 = jax.tree_util.tree_map(lambda x: x[i], jax.device_get(tasks.batch_reset(env, keys)))
+    acts = np.concatenate([o["actions"][i, :n], np.repeat(o["actions"][i, n - 1 : n], 15, 0)])
+    ok, failed, n_c = _c_replay(env, s0, acts)
+    assert ok and not failed, f"{task} episode {i}: MuJoCo C replay did not succeed ({n_c} steps)"
+    assert abs(n_c - n) <= 15
+    return names
 
 
-@_MJX_GRASP
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["localization", "identification", "li"])
 def test_expert_succeeds(task):
-    env = envs.make(task, **MJX_SOLVER)
-    keys = jax.random.split(jax.random.key(11), 2)
-    o = jax.device_get(expert.batch_rollout(env, keys, n_steps=N_STEPS[task], batch="map"))
+    """Two MJX episodes: both objects (localization, li) and both sounds / boxes (identification,
+    li) are covered."""
+    env = envs.make(task)
+    if task == "localization":
+        want = [lambda t, b, f: t == 0, lambda t, b, f: t == 1]
+    elif task == "identification":
+        want = [lambda t, b, f: b == 0, lambda t, b, f: b == 1]
+    else:
+        want = [lambda t, b, f: (t == 0) & (b == 1), lambda t, b, f: (t == 1) & (b == 0)]
+    keys = _pick_keys(env, want)
+    n_steps = N_STEPS[task]
+    o = jax.device_get(expert.batch_rollout(env, keys, n_steps=n_steps, batch="one"))
     for i in range(len(keys)):
-        seen = _check_episode(o, i, task, N_STEPS[task])
-        assert "shake" not in seen and "place" not in seen
+        names = _check_episode(env, o, i, keys, task, n_steps)
+        assert "shake" not in names and "place" not in names
+        # The expert carried the object it was told is the target.
+        assert int(o["first_object"][i]) == int(o["target_object"][i])
     if task != "localization":
         # Identification-type tasks: the box follows the sound (A -> box 0, B -> box 1).
         assert np.all(o["target_box"] == o["sound_id"][:, 0])
+        assert set(o["target_box"].tolist()) == {0, 1}
 
 
-@_MJX_GRASP
 @pytest.mark.slow
 def test_exploratory_both_branches():
-    env = envs.make("exploratory", **MJX_SOLVER)
-    ex = expert.make_expert(env)
-    keys = jax.random.split(jax.random.key(5), 32)
-
-    @jax.jit
-    @jax.vmap
-    def branch(k):
-        s = env.reset(k)
-        return ex.init(s, jax.random.fold_in(k, 1)).obj == s.info["target_object"]
-
-    b = np.asarray(branch(keys))
-    chosen = jnp.stack([keys[int(np.argmax(b))], keys[int(np.argmax(~b))]])  # sounding, silent
+    env = envs.make("exploratory")
+    keys = _pick_keys(env, [lambda t, b, f: f == t, lambda t, b, f: f != t])  # sounding, silent
     n_steps = N_STEPS["exploratory"]
-    o = jax.device_get(expert.batch_rollout(env, chosen, n_steps=n_steps, batch="map"))
-    sounding = _check_episode(o, 0, "exploratory", n_steps)
-    silent = _check_episode(o, 1, "exploratory", n_steps)
+    o = jax.device_get(expert.batch_rollout(env, keys, n_steps=n_steps, batch="one"))
+    sounding = _check_episode(env, o, 0, keys, "exploratory", n_steps)
+    silent = _check_episode(env, o, 1, keys, "exploratory", n_steps)
     assert int(o["first_object"][0]) == int(o["target_object"][0])
     assert int(o["first_object"][1]) != int(o["target_object"][1])
     # First object sounding: shake once, then straight to the box.
@@ -265,5 +219,9 @@ def test_exploratory_both_branches():
     first_shake = np.flatnonzero(ph == expert.SHAKE)
     first_shake = first_shake[first_shake < np.flatnonzero(ph == expert.PLACE)[0]]
     assert not np.any(o["source_active"][1, first_shake])  # it really was silent
+    # The put-back object rests where it was picked up (within 1 cm) and is not in the box.
+    first = int(o["first_object"][1])
+    start, end = o["object_pos"][1, 0, first], o["object_pos"][1, int(o["length"][1]) - 1, first]
+    assert np.linalg.norm(end[:2] - start[:2]) < 0.01 and abs(end[2] - start[2]) < 0.005
     # The sounding object sounded while it was shaken (what the expert listened to).
     assert np.any(o["source_active"][0, o["phase"][0] == expert.SHAKE])
