@@ -585,27 +585,32 @@ class Sampler:
         }
 
     def iterate(self, start: int = 0, stop: int | None = None) -> Iterator[dict]:
-        """Batches ``start, start + 1, ...`` prepared ahead on background threads."""
+        """Batches ``start, start + 1, ...`` prepared ahead on background threads.
+
+        Workers take batch indices at most ``prefetch + workers`` ahead of the consumer, so at
+        most that many batches wait in memory, and the batch the consumer waits for is never
+        held back by later ones that finished first.
+        """
         stop_flag = threading.Event()
-        counter = {"next": start}
-        lock = threading.Lock()
-        results: dict[int, dict] = {}
+        state = {"next": start, "consumed": start}
+        results: dict[int, Any] = {}
         cond = threading.Condition()
+        ahead = self.prefetch + self.workers
 
         def work():
-            while not stop_flag.is_set():
-                with lock:
-                    i = counter["next"]
-                    if stop is not None and i >= stop:
+            while True:
+                with cond:
+                    while state["next"] >= state["consumed"] + ahead and not stop_flag.is_set():
+                        cond.wait(0.1)
+                    i = state["next"]
+                    if stop_flag.is_set() or (stop is not None and i >= stop):
                         return
-                    counter["next"] = i + 1
+                    state["next"] = i + 1
                 try:
                     b = self.batch(i)
                 except Exception as e:  # surfaced in the consumer
                     b = e
                 with cond:
-                    while len(results) >= self.prefetch + self.workers and not stop_flag.is_set():
-                        cond.wait(0.1)
                     results[i] = b
                     cond.notify_all()
 
@@ -619,6 +624,7 @@ class Sampler:
                     while i not in results:
                         cond.wait(0.1)
                     b = results.pop(i)
+                    state["consumed"] = i + 1
                     cond.notify_all()
                 if isinstance(b, Exception):
                     raise b

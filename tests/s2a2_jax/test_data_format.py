@@ -1,6 +1,8 @@
 """Dataset format: chunked arrays, atomic episodes, corruption detection, windowed sampling."""
 
 import json
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -178,3 +180,24 @@ def test_sampler_batches_match_episodes_and_are_deterministic(tmp_path):
     np.testing.assert_array_equal(it[4]["actions"], s.batch(4)["actions"])
     with pytest.raises(ValueError, match="unknown observation keys"):
         data.Sampler(ds, ("depth",), 1, 1, 1)
+
+
+def test_prefetch_does_not_stall_behind_a_slow_batch(tmp_path):
+    """A slow batch while the other worker races ahead must not block the iterator (it once
+    did: the finished later batches filled the prefetch buffer and the slow one could not be
+    stored)."""
+    root, _ = _make(tmp_path)
+
+    class Slow(data.Sampler):
+        def batch(self, i):
+            if i % 7 == 0:
+                time.sleep(0.3)
+            return {"i": i}
+
+    s = Slow(data.Dataset(root), ("state",), 2, 1, 2, prefetch=1, workers=2)
+    got = []
+    th = threading.Thread(target=lambda: got.extend(b["i"] for b in s.iterate(0, 16)), daemon=True)
+    th.start()
+    th.join(timeout=30)
+    assert not th.is_alive(), f"iterator stalled after {len(got)} batches"
+    assert got == list(range(16))
