@@ -193,80 +193,17 @@ def test_missing_key_fails_with_its_name(tiny):
 
 
 # --------------------------------------------------------------------------------------------
-# Learning test (the task of tests/policies/test_learning.py: the action depends only on the
-# acoustic inputs).
+# Learning test (the shared acoustic-only task of conftest.py; the baseline control is in
+# test_learning.py).
 # --------------------------------------------------------------------------------------------
-
-N_TRAIN, N_TEST, BATCH, AMP = 128, 64, 32, 0.8
-
-
-def make_data(cfg, n, seed):
-    """Side c = +-1: spatial-map peak left/right, spectrogram band low/high; rgb/state noise."""
-    rng = np.random.default_rng(seed)
-    c = rng.choice([-1.0, 1.0], size=n)
-    t = cfg.n_obs_steps
-    h, w = cfg.map_hw
-    yy, xx = np.mgrid[0:h, 0:w]
-    cx = np.where(c > 0, 0.75, 0.25) * (w - 1) + rng.uniform(-1, 1, n)
-    cy = rng.uniform(0.2, 0.8, n) * (h - 1)
-    blob = np.exp(-((xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2) / 8.0)
-    smap = blob[:, None, :, :, None] + 0.05 * rng.normal(size=(n, t, h, w, cfg.n_map_channels))
-    sh, sw = cfg.spec_hw
-    band = np.zeros((n, sh))
-    band[c > 0, : sh // 2] = 1.0
-    band[c < 0, sh // 2 :] = 1.0
-    spec = band[:, None, :, None] * rng.uniform(0.5, 1.0, size=(n, t, sh, sw))
-    obs = {
-        "rgb": rng.uniform(0, 1, size=(n, t, cfg.n_cams, *cfg.image_hw, 3)),
-        "spatial_map": smap,
-        "spectrogram": spec,
-        "state": rng.normal(size=(n, t, cfg.d_state)),
-    }
-    obs = {k: jnp.asarray(v, jnp.float32) for k, v in obs.items() if k in cfg.obs_keys}
-    actions = np.broadcast_to(AMP * c[:, None, None], (n, cfg.horizon, cfg.d_action))
-    return {
-        "obs": obs,
-        "actions": jnp.asarray(actions, jnp.float32),
-        "action_is_pad": jnp.zeros((n, cfg.horizon), bool),
-    }
-
-
-def train_and_eval(cfg, steps, lr):
-    model = cfg.create(jax.random.key(0))
-    graphdef, params, rest = base.split(model)
-    data, test = make_data(cfg, N_TRAIN, 1), make_data(cfg, N_TEST, 2)
-    opt = optax.adam(lr)
-
-    @jax.jit
-    def fit(params, rest, key):
-        def step(carry, k):
-            params, rest, opt_state = carry
-            k_idx, k_loss = jax.random.split(k)
-            idx = jax.random.choice(k_idx, N_TRAIN, (BATCH,), replace=False)
-            batch = jax.tree.map(lambda x: x[idx], data)
-            (loss, (_, rest)), grads = jax.value_and_grad(base.loss_fn, argnums=1, has_aux=True)(
-                graphdef, params, rest, batch, k_loss
-            )
-            upd, opt_state = opt.update(grads, opt_state, params)
-            return (optax.apply_updates(params, upd), rest, opt_state), loss
-
-        (params, rest, _), losses = jax.lax.scan(
-            step, (params, rest, opt.init(params)), jax.random.split(key, steps)
-        )
-        pred = nnx.merge(graphdef, params, rest).sample_actions(test["obs"], jax.random.key(3))
-        return losses, pred
-
-    losses, pred = fit(params, rest, jax.random.key(4))
-    assert np.isfinite(np.asarray(losses)).all()
-    return float(jnp.abs(pred - test["actions"]).mean())
 
 
 @pytest.mark.slow
-def test_acoustic_task_needs_acoustic_inputs():
-    err_s2a2 = train_and_eval(policies.config("pi0", "ci", "s2a2"), 250, 1e-3)
-    err_base = train_and_eval(policies.config("pi0", "ci", "baseline"), 250, 1e-3)
-    print(f"pi0: held-out |error| s2a2 {err_s2a2:.3f} baseline {err_base:.3f}")
-    # Measured here: s2a2 0.24, baseline 0.80 (chance is 0.8). Flow-matching samples are still
-    # noisy after 250 CPU steps, hence a looser bound than the deterministic policies' 0.25.
-    assert err_s2a2 < 0.35, err_s2a2
-    assert err_base > 0.5, err_base
+def test_acoustic_task_needs_acoustic_inputs(acoustic_task):
+    cfg = policies.config("pi0", "ci", "s2a2")
+    err, err_flip, (loss,), _ = acoustic_task.train_and_eval(cfg, ((None, 250),), 1e-3)
+    print(f"pi0: held-out |error| s2a2 {err:.3f}, acoustics flipped {err_flip:.3f}")
+    # Flow-matching samples are still noisy after 250 CPU steps, hence a looser bound than the
+    # deterministic policies' 0.25 (chance is 0.8).
+    assert err < 0.35, (err, loss[-10:])
+    assert err_flip < 0.35, err_flip

@@ -8,8 +8,7 @@ import pytest
 from flax import nnx
 
 import policies
-from policies import base
-from policies.vqbet import ResidualVQVAE, VQBeTConfig, focal_loss, residual_quantize
+from policies.vqbet import ResidualVQVAE, focal_loss, residual_quantize
 
 
 def test_focal_loss_matches_formula(rng):
@@ -106,93 +105,21 @@ def test_missing_key_and_bad_phase_fail_with_names():
 
 
 # --------------------------------------------------------------------------------------------
-# Learning test (the task of tests/policies/test_learning.py: the action depends only on the
-# acoustic inputs), with VQ-BeT's two phases.
+# Learning test (the shared acoustic-only task of conftest.py; the baseline control is in
+# test_learning.py), with VQ-BeT's two phases.
 # --------------------------------------------------------------------------------------------
-
-N_TRAIN, N_TEST, BATCH, AMP = 128, 64, 32, 0.8
-
-
-def make_data(cfg, n, seed):
-    """Side c = +-1: spatial-map peak left/right, spectrogram band low/high; rgb/state noise."""
-    rng = np.random.default_rng(seed)
-    c = rng.choice([-1.0, 1.0], size=n)
-    t = cfg.n_obs_steps
-    h, w = cfg.map_hw
-    yy, xx = np.mgrid[0:h, 0:w]
-    cx = np.where(c > 0, 0.75, 0.25) * (w - 1) + rng.uniform(-1, 1, n)
-    cy = rng.uniform(0.2, 0.8, n) * (h - 1)
-    blob = np.exp(-((xx - cx[:, None, None]) ** 2 + (yy - cy[:, None, None]) ** 2) / 8.0)
-    smap = blob[:, None, :, :, None] + 0.05 * rng.normal(size=(n, t, h, w, cfg.n_map_channels))
-    sh, sw = cfg.spec_hw
-    band = np.zeros((n, sh))
-    band[c > 0, : sh // 2] = 1.0
-    band[c < 0, sh // 2 :] = 1.0
-    spec = band[:, None, :, None] * rng.uniform(0.5, 1.0, size=(n, t, sh, sw))
-    obs = {
-        "rgb": rng.uniform(0, 1, size=(n, t, cfg.n_cams, *cfg.image_hw, 3)),
-        "spatial_map": smap,
-        "spectrogram": spec,
-        "state": rng.normal(size=(n, t, cfg.d_state)),
-    }
-    obs = {k: jnp.asarray(v, jnp.float32) for k, v in obs.items() if k in cfg.obs_keys}
-    actions = np.broadcast_to(AMP * c[:, None, None], (n, cfg.horizon, cfg.d_action))
-    return {
-        "obs": obs,
-        "actions": jnp.asarray(actions, jnp.float32),
-        "action_is_pad": jnp.zeros((n, cfg.horizon), bool),
-    }
-
-
-def train_two_phases(cfg: VQBeTConfig, lr: float):
-    model = cfg.create(jax.random.key(0))
-    graphdef, params, rest = base.split(model)
-    data, test = make_data(cfg, N_TRAIN, 1), make_data(cfg, N_TEST, 2)
-    opt = optax.adam(lr)
-
-    def run(params, phase, steps, key):
-        def step(carry, k):
-            params, opt_state = carry
-            k_idx, k_loss = jax.random.split(k)
-            idx = jax.random.choice(k_idx, N_TRAIN, (BATCH,), replace=False)
-            batch = jax.tree.map(lambda x: x[idx], data)
-            loss = lambda p: nnx.merge(graphdef, p, rest).loss(batch, k_loss, phase=phase)
-            (value, _), grads = jax.value_and_grad(loss, has_aux=True)(params)
-            upd, opt_state = opt.update(grads, opt_state, params)
-            return (optax.apply_updates(params, upd), opt_state), value
-
-        # A fresh optimizer per phase, as the trainer does.
-        (params, _), losses = jax.lax.scan(
-            step, (params, opt.init(params)), jax.random.split(key, steps)
-        )
-        return params, losses
-
-    @jax.jit
-    def fit(params, key):
-        k1, k2 = jax.random.split(key)
-        params, l1 = run(params, "vqvae", cfg.phase_steps()["vqvae"], k1)
-        after_vq = params
-        params, l2 = run(params, "policy", cfg.phase_steps()["policy"], k2)
-        pred = nnx.merge(graphdef, params, rest).sample_actions(test["obs"], jax.random.key(3))
-        return after_vq, params, l1, l2, pred
-
-    init = params
-    after_vq, params, l1, l2, pred = fit(params, jax.random.key(4))
-    assert np.isfinite(np.asarray(l1)).all() and np.isfinite(np.asarray(l2)).all()
-    err = float(jnp.abs(pred - test["actions"]).mean())
-    return err, (init, after_vq, params), model
 
 
 @pytest.mark.slow
-def test_acoustic_task_needs_acoustic_inputs():
+def test_acoustic_task_needs_acoustic_inputs(acoustic_task):
     # Few hundred CPU steps: the paper's offset weight 10000 drowns the code heads' gradients in
     # the shared trunk for thousands of steps, so this test weights the offset L1 by 10.
-    kw = dict(phases=(("vqvae", 150), ("policy", 250)), offset_weight=10.0)
-    err_s2a2, (init, after_vq, final), model = train_two_phases(
-        policies.config("vqbet", "ci", "s2a2", **kw), 1e-3
+    cfg = policies.config(
+        "vqbet", "ci", "s2a2", phases=(("vqvae", 150), ("policy", 150)), offset_weight=10.0
     )
-    err_base, *_ = train_two_phases(policies.config("vqbet", "ci", "baseline", **kw), 1e-3)
-    print(f"vqbet: held-out |error| s2a2 {err_s2a2:.3f} baseline {err_base:.3f}")
+    err, err_flip, _, (init, after_vq, final) = acoustic_task.train_and_eval(cfg, cfg.phases, 1e-3)
+    print(f"vqbet: held-out |error| s2a2 {err:.3f}, acoustics flipped {err_flip:.3f}")
+    model = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
 
     # Each phase moves exactly the parameters model.trainable(phase) selects: the VQ-VAE phase
     # leaves the policy untouched and the policy phase leaves the VQ-VAE exactly as it was.
@@ -205,6 +132,6 @@ def test_acoustic_task_needs_acoustic_inputs():
     vq, pol = model.trainable("vqvae"), model.trainable("policy")
     assert same(init, after_vq, pol) and not same(init, after_vq, vq)
     assert same(after_vq, final, vq) and not same(after_vq, final, pol)
-    # ... and the acoustic inputs are what makes the task learnable.
-    assert err_s2a2 < 0.25, err_s2a2
-    assert err_base > 0.5, err_base
+    # ... and the policy fits the task by following the acoustic inputs.
+    assert err < 0.25, err
+    assert err_flip < 0.25, err_flip
