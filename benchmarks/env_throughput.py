@@ -62,6 +62,10 @@ def main(argv=None):
     )
     ap.add_argument("--render-sizes", default="96,224", help="square image sizes; '' for none")
     ap.add_argument("--n-repeat", type=int, default=3)
+    ap.add_argument("--iterations", type=int, default=None, help="override TaskConfig.iterations")
+    ap.add_argument(
+        "--ls-iterations", type=int, default=None, help="override TaskConfig.ls_iterations"
+    )
     args = ap.parse_args(argv)
     batches = parse_batches(args.batches)
     modes = [m for m in args.modes.split(",") if m]
@@ -70,7 +74,12 @@ def main(argv=None):
             raise ValueError(f"unknown mode {m!r}; valid: vmap, map, one-by-one")
     sizes = [int(s) for s in args.render_sizes.split(",") if s.strip()]
 
-    env = envs.make(args.task)
+    overrides = {}
+    if args.iterations is not None:
+        overrides["iterations"] = args.iterations
+    if args.ls_iterations is not None:
+        overrides["ls_iterations"] = args.ls_iterations
+    env = envs.make(args.task, **overrides)
     c_rate = mujoco_c_steps_per_s(env, 300)
     try:
         importlib.import_module("envs.render")
@@ -119,11 +128,16 @@ def main(argv=None):
     cols = ["batch", "mode", "compile s", "ctrl steps/s", "vs MuJoCo C"] + [
         f"steps/s +2 cams {sz}px" for sz in sizes
     ]
-    print_table(f"{args.task}: MJX control steps/s (MuJoCo C: {c_rate:.0f}/s)", cols, rows)
+    solver = f"solver {env.config.iterations}/{env.config.ls_iterations}"
+    print_table(
+        f"{args.task}, {solver}: MJX control steps/s (MuJoCo C: {c_rate:.0f}/s)", cols, rows
+    )
     write_json(
-        "env_throughput",
+        "env_throughput" + ("" if not overrides else f"_it{env.config.iterations}"),
         {
             "task": args.task,
+            "iterations": env.config.iterations,
+            "ls_iterations": env.config.ls_iterations,
             "control_steps_per_call": args.steps,
             "n_substeps": env.n_substeps,
             "mujoco_c_steps_per_s": c_rate,
