@@ -150,6 +150,9 @@ def bench_policy(name, args, batch):
         timed = _with_cpu_time(select)
         res["select"] = time_fn(timed, **rep)
         res["select_cpu_ms"] = 1e3 * float(np.median(timed.cpu_s[1:]))
+    if args.partial is not None:  # torch figures first: the JAX reference can be slow
+        args.partial[f"{name}/b{batch}"] = res
+        write_json(args.out, args.payload)
     obs = {k: jax.numpy.asarray(v.numpy()) for k, v in hist.items()}
     graphdef, state = nnx.split(model)
 
@@ -198,13 +201,14 @@ def main(argv=None):
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit("--device cuda: torch has no CUDA device here")
     payload = {
-        "args": vars(args),
+        "args": dict(vars(args)),
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "results": {},
     }
     rows = []
+    args.payload, args.partial = payload, payload["results"]
     for name in names:
         for b in parse_batches(args.batches):
             r = bench_policy(name, args, b)

@@ -3,9 +3,11 @@
 Oracle: the JAX model itself (``model.sample_actions`` on normalized obs, unnormalized), with the
 sampler noise drawn from the same key (``convert.jax_noise``); tolerance 1e-4 in float32.
 ``policy.pt`` is loaded in a subprocess in which ``import jax`` fails. Cases (CI presets, kept
-small for time): ACT under all four conditions; Diffusion under ``s2a2`` (DDPM) and
-``baseline`` (DDIM with the resize path); VQ-BeT under ``s2a2`` and ``baseline`` (with the
-camera resize); the pi0-style policy (``tiny`` preset) under all four conditions.
+small for time): ACT and the pi0-style policy (``tiny`` preset) under all four conditions;
+Diffusion under ``s2a2`` (DDPM), ``baseline`` (DDIM, resize path) and ``wo_spat`` (2 DDIM
+steps); VQ-BeT under ``s2a2``, ``baseline`` (camera resize) and ``wo_spec``. (Diffusion
+``wo_spec`` and VQ-BeT ``wo_spat`` are left out for CI time: a condition only selects which of
+the per-key encoders exist, and each encoder is covered.)
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ CASES = {  # name: (policy, condition, overrides) on the ci preset ("preset" ove
     ),
     "vqbet-s2a2": ("vqbet", "s2a2", {}),
     "vqbet-baseline": ("vqbet", "baseline", dict(encoder_hw=(12, 12))),
+    "diffusion-wo_spat": ("diffusion", "wo_spat", dict(sampler="ddim", num_inference_steps=2)),
+    "vqbet-wo_spec": ("vqbet", "wo_spec", {}),
     "pi0-baseline": ("pi0", "baseline", dict(preset="tiny")),
     "pi0-s2a2": ("pi0", "s2a2", dict(preset="tiny")),
     "pi0-wo_spec": ("pi0", "wo_spec", dict(preset="tiny")),
@@ -147,7 +151,7 @@ def test_export_files_and_safetensors_round_trip(exported):
     np.testing.assert_allclose(out, e["ref"], atol=TOL, rtol=0)
 
 
-@pytest.mark.parametrize("case", ["act-s2a2", "diffusion-baseline", "vqbet-s2a2", "pi0-s2a2"])
+@pytest.mark.parametrize("case", ["act-s2a2", "diffusion-baseline", "vqbet-s2a2", "pi0-wo_spat"])
 def test_onnx_matches_jax(exported, tmp_path, case):
     ort = pytest.importorskip("onnxruntime")
     e = exported[case]
