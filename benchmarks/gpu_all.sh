@@ -15,7 +15,7 @@ export PYTHONUNBUFFERED=1 S2A2_BENCH_DIR="$out"
 nvidia-smi --query-gpu=name,memory.total --format=csv
 run() { local t=$1; shift; echo "== $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i "warp" | tail -40; }
 if [[ $part == open || $part == all ]]; then
-  run 270 benchmarks/expert_success.py --episodes 200 --batch 200 --iterations 30 --ls-iterations 20
+  run 270 benchmarks/expert_success.py --episodes 200 --batch 200 --mode vmap --n-steps 700 --c-replays 8
   run 180 benchmarks/collect.py --batches 64,256 --size 224 --loader-episodes 4
   run 100 benchmarks/policy_step.py --preset paper --policies act,diffusion,vqbet,pi0 \
     --conditions baseline,s2a2 --batch 32 --infer-batch 1 --dtype float32 --n-repeat 10
