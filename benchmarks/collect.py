@@ -205,6 +205,12 @@ def main(argv=None):
     ap.add_argument("--stages", default=",".join(STAGES), help="subset of " + ",".join(STAGES))
     ap.add_argument("--iterations", type=int, default=30, help="MJX solver iterations (run: 30)")
     ap.add_argument("--ls-iterations", type=int, default=20, help="line search (run: 20)")
+    ap.add_argument(
+        "--unroll-physics",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="physics substeps unrolled in the pipeline (auto: as the collector: off)",
+    )
     ap.add_argument("--loader-episodes", type=int, default=1, help="0 skips the loader part")
     ap.add_argument("--loader-steps", type=int, default=PAPER_EPISODE_STEPS)
     args = ap.parse_args(argv)
@@ -222,10 +228,10 @@ def main(argv=None):
     on_cpu = jax.default_backend() == "cpu"
     batches = parse_batches(args.batches)
     # As the collector runs: one environment per call on the CPU (physics substeps as a scan),
-    # batches in lock step elsewhere.
-    pipe = Pipeline(
-        env, obs_config=ObsConfig(image_size=args.size, unroll_physics=False if on_cpu else None)
-    )
+    # batches in lock step elsewhere (substeps as a scan there too; "on" measures the unrolled
+    # alternative, which avoids a scan nested in the pipeline's scan).
+    unroll = {"auto": False if on_cpu else None, "on": True, "off": False}[args.unroll_physics]
+    pipe = Pipeline(env, obs_config=ObsConfig(image_size=args.size, unroll_physics=unroll))
     ex = expert.make_expert(env)
     ps1 = jax.jit(pipe.reset)(jax.random.key(0))
     es1 = jax.jit(ex.init)(ps1.env, jax.random.key(1))
@@ -235,6 +241,7 @@ def main(argv=None):
         "task": args.task,
         "size": args.size,
         "solver": overrides,
+        "unroll_physics": pipe.unroll_physics,
         "mujoco_c_1core_steps_per_s": ref,
         "paper_li_steps_upper_bound": upper,
         "stages": [],

@@ -59,7 +59,7 @@ class RunConfig:
     """Base random seed; seed i of a multi-seed run uses seed + i."""
     n_seeds: int = 1
     """Seeds trained at once (vmapped over seeds; the paper runs 3 per cell)."""
-    steps: int = 1_500
+    steps: int = 800
     """Training steps."""
     batch_size: int = 8
     """Training batch size (global, split over devices)."""
@@ -67,7 +67,7 @@ class RunConfig:
     """Multiplier on the policy preset's learning rate (1.0 = the paper's value)."""
     episodes: int = 12
     """Expert demonstrations to collect (only successful ones enter the dataset)."""
-    episode_steps: int = 450
+    episode_steps: int = 400
     """Control steps per episode at 30 Hz (the paper's limit: 700, about 23 s; the expert needs
     about 280 for localization, identification and li, up to 570 for exploratory)."""
     image_size: int = 64
@@ -154,7 +154,9 @@ def _paper(**kw) -> RunConfig:
         batch_size=PAPER_BATCH["act"],
         episodes=PAPER_EPISODES["localization"],
         image_size=224,
-        collect_batch=256,
+        # The host holds a batch's records until its last episode ends: at 224 px, 128
+        # episodes of up to 700 steps are at most 49 GB (256 would be 99 GB).
+        collect_batch=128,
         eval_every=10_000,
         eval_episodes=100,
         checkpoint_every=10_000,

@@ -140,23 +140,21 @@ def test_stored_spatial_map_peak_on_the_source(collected):
 @pytest.mark.slow
 def test_evaluating_a_replay_of_the_demos_reaches_their_success(collected):
     """Closed-loop evaluation of a 'policy' that replays the expert's stored actions succeeds on
-    every stored (successful) demonstration, at the step the demonstration ended."""
+    a stored (successful) demonstration, at the step the demonstration ended. One episode (the
+    evaluator's single-environment path; a vmapped pair of MJX environments costs twice as long
+    on the CPU)."""
     from s2a2_jax import evaluate as ev
     from s2a2_jax.pipeline import ObsConfig, Pipeline
 
     root, _ = collected
     ds = data.Dataset(root)
-    lengths = ds.lengths()
-    n_steps = int(lengths.max()) + 3
-    acts = np.zeros((len(ds), n_steps, 9), np.float32)
-    for i in range(len(ds)):
-        a = ds.episode(i)["action"]
-        acts[i, : len(a)] = a
-        acts[i, len(a) :] = a[-1]
-    acts = jnp.asarray(acts)
-    reset_keys = jnp.stack([jax.random.fold_in(jax.random.key(7), e["index"]) for e in ds.episodes])
-    # Substeps as a scan (the collector's physics; unrolling compiles longer than these short
-    # episodes run).
+    length = int(ds.lengths()[0])
+    n_steps = length + 3
+    a = ds.episode(0)["action"]
+    acts = jnp.asarray(np.concatenate([a, np.repeat(a[-1:], n_steps - length, axis=0)])[None])
+    reset_keys = jax.random.fold_in(jax.random.key(7), ds.episodes[0]["index"])[None]
+    # Substeps as a scan (the collector's physics; unrolling compiles longer than this short
+    # episode runs).
     pipe = Pipeline(
         envs.make("localization", **PHYSICS),
         obs_config=ObsConfig(image_size=SIZE, unroll_physics=False),
@@ -166,12 +164,12 @@ def test_evaluating_a_replay_of_the_demos_reaches_their_success(collected):
         None,
         (None, None, None),
         jax.random.key(0),
-        n_episodes=len(ds),
+        n_episodes=1,
         n_steps=n_steps,
         policy_step=lambda obs, t, k: acts[:, t],
         reset_keys=reset_keys,
     )
     assert res.success_rate == 1.0
-    # Another compiled program (a vmapped scan) replays the contacts with float round-off of
-    # its own: the episode ends where it did, to within a few steps.
-    assert np.all(np.abs(res.steps_to_done - lengths) <= 3), (res.steps_to_done, lengths)
+    # Another compiled program (the evaluator's scan) replays the contacts with float round-off
+    # of its own: the episode ends where it did, to within a few steps.
+    assert abs(int(res.steps_to_done[0]) - length) <= 3, (res.steps_to_done, length)
