@@ -74,9 +74,9 @@ class RunConfig:
     """Side of the square camera images, acoustic map and spectrogram fed to the policy (px)."""
     audio_rate_hz: int = 10
     """Acoustic feature update rate in Hz (1 to 30; the paper uses 10)."""
-    solver_iterations: int = 30
-    """MJX constraint-solver iterations (the 5 of MuJoCo Playground's recipe drop grasped cubes)."""
-    solver_ls_iterations: int = 20
+    solver_iterations: int = 5
+    """MJX constraint-solver iterations (MuJoCo Playground's 5; the pads' soft contacts hold)."""
+    solver_ls_iterations: int = 8
     """MJX line-search iterations (Playground's recipe: 8)."""
     collect_batch: int = 8
     """Environments simulated in parallel during collection."""
