@@ -114,7 +114,10 @@ def make_rollout(
                 return add(ps), add(obs)
         else:
             reset = jax.vmap(pipeline.reset)
-            step = jax.vmap(pipeline.step)
+            # Episodes reset together and stay in lock step: one audio branch for the batch
+            # (under vmap, a per-episode cond would run the front-end at every step).
+            # Pipelines without it (test stand-ins) are vmapped.
+            step = getattr(pipeline, "step_batch", None) or jax.vmap(pipeline.step)
         ps = reset(rkeys)
         if policy_step is None:
             from flax import nnx
