@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Every GPU figure the issues ask for, on the offline GPU machine (see README.md here), in parts that
 # each fit one 10-minute device call.
-# Usage there (with .whl carried):  bash benchmarks/gpu_all.sh OUTDIR [open|speed|all]
+# Usage there (with .whl carried):  bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all]
 #   open:  expert success (issue 6), collection (issue 8), policy steps and export latency
+#   export: select_action latency of the exported torch programs (issue 11)
 #   speed: renderer, front-end, cameras and env throughput (issues 3, 4, 5)
 # Each benchmark has its own time limit so one slow row cannot eat the others' budget.
 set -uo pipefail
@@ -19,6 +20,10 @@ if [[ $part == open || $part == all ]]; then
   run 180 benchmarks/collect.py --batches 64,256 --size 224 --loader-episodes 4
   run 100 benchmarks/policy_step.py --preset paper --policies act,diffusion,vqbet,pi0 \
     --conditions baseline,s2a2 --batch 32 --infer-batch 1 --dtype float32 --n-repeat 10
+fi
+if [[ $part == export || $part == all ]]; then
+  run 400 benchmarks/export_latency.py --device cuda --policies act,diffusion,vqbet --out export_latency_gpu
+  run 180 benchmarks/export_latency.py --device cuda --policies pi0 --in-memory --out export_latency_gpu_pi0
 fi
 if [[ $part == speed || $part == all ]]; then
   run 120 benchmarks/audio_render.py --batches 1,256,1024,4096
