@@ -151,7 +151,11 @@ def test_export_files_and_safetensors_round_trip(exported):
     np.testing.assert_allclose(out, e["ref"], atol=TOL, rtol=0)
 
 
-@pytest.mark.parametrize("case", ["act-s2a2", "diffusion-baseline", "vqbet-s2a2", "pi0-wo_spat"])
+# ACT only in CI: the TorchScript-to-ONNX exporter takes 2-7 minutes per model on a 2-core runner
+# for the unrolled samplers of Diffusion (100 DDPM steps), pi0 (10 Euler steps) and VQ-BeT; add
+# their cases here (diffusion-baseline, vqbet-s2a2, pi0-wo_spat) to check them locally.
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["act-s2a2"])
 def test_onnx_matches_jax(exported, tmp_path, case):
     ort = pytest.importorskip("onnxruntime")
     e = exported[case]
