@@ -5,9 +5,8 @@ sampler noise drawn from the same key (``convert.jax_noise``); tolerance 1e-4 in
 ``policy.pt`` is loaded in a subprocess in which ``import jax`` fails. Cases (CI presets, kept
 small for time): ACT and the pi0-style policy (``tiny`` preset) under all four conditions;
 Diffusion under ``s2a2`` (DDPM), ``baseline`` (DDIM, resize path) and ``wo_spat`` (2 DDIM
-steps); VQ-BeT under ``s2a2``, ``baseline`` (camera resize) and ``wo_spec``. (Diffusion
-``wo_spec`` and VQ-BeT ``wo_spat`` are left out for CI time: a condition only selects which of
-the per-key encoders exist, and each encoder is covered.)
+steps), ``wo_spec`` (2 DDIM steps); VQ-BeT under ``s2a2``, ``baseline`` (camera resize),
+``wo_spec`` and ``wo_spat``. ONNX (onnxruntime) parity runs for ACT in CI, the others locally.
 """
 
 from __future__ import annotations
@@ -50,6 +49,8 @@ CASES = {  # name: (policy, condition, overrides) on the ci preset ("preset" ove
     "vqbet-baseline": ("vqbet", "baseline", dict(encoder_hw=(12, 12))),
     "diffusion-wo_spat": ("diffusion", "wo_spat", dict(sampler="ddim", num_inference_steps=2)),
     "vqbet-wo_spec": ("vqbet", "wo_spec", {}),
+    "diffusion-wo_spec": ("diffusion", "wo_spec", dict(sampler="ddim", num_inference_steps=2)),
+    "vqbet-wo_spat": ("vqbet", "wo_spat", {}),
     "pi0-baseline": ("pi0", "baseline", dict(preset="tiny")),
     "pi0-s2a2": ("pi0", "s2a2", dict(preset="tiny")),
     "pi0-wo_spec": ("pi0", "wo_spec", dict(preset="tiny")),
