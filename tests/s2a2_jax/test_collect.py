@@ -13,15 +13,14 @@ from s2a2_jax import data
 
 SIZE = 16
 STEPS = 360
-PHYSICS = {"iterations": 30, "ls_iterations": 20}  # the run default (s2a2_jax.config)
+# A stiffer solve than the run default (5/8, s2a2_jax.config); the expert holds grasps at both.
+PHYSICS = {"iterations": 30, "ls_iterations": 20}
 
 
-@pytest.fixture(scope="module")
-def collected(tmp_path_factory):
-    root = tmp_path_factory.mktemp("collect") / "ds"
+def _collect(root, n_episodes):
     data.collect(
         "localization",
-        1,
+        n_episodes,
         7,
         root,
         image_size=SIZE,
@@ -30,6 +29,12 @@ def collected(tmp_path_factory):
         progress=False,
         env_overrides=PHYSICS,
     )
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    root = tmp_path_factory.mktemp("collect") / "ds"
+    _collect(root, 1)
     first = json.loads((root / "dataset.json").read_text())
     # Simulate a run killed while writing: a half-written episode folder and an episode folder
     # whose record never reached dataset.json (it is rewritten, not duplicated).
@@ -39,17 +44,7 @@ def collected(tmp_path_factory):
         root / "episodes" / f"{first['episodes'][0]['index']:06d}",
         root / "episodes" / f"{n_att:06d}",
     )
-    data.collect(
-        "localization",
-        2,
-        7,
-        root,
-        image_size=SIZE,
-        episode_steps=STEPS,
-        batch=1,
-        progress=False,
-        env_overrides=PHYSICS,
-    )
+    _collect(root, 2)
     return root, first
 
 
