@@ -1,16 +1,23 @@
 """Microphone-array geometry: the simulated circle layout and the real robot's rectangle layout.
 
 All positions are world (room) coordinates in metres. Microphones are ordered array by array:
-``mic_pos[a * mics_per_array + m]`` is microphone ``m`` of array ``a``.
+``mic_pos[a * mics_per_array + m]`` is microphone ``m`` of array ``a`` (the front-end's order).
+
+Both layouts are data: with default arguments, :func:`sim_layout` and :func:`real_layout` read the
+setup files ``audio/setups/sim_circle.json`` and ``audio/setups/real_rectangle.json`` shipped with
+the package (``audio.calibration`` reads, validates and writes such files, with the sound-card
+channel of every microphone and the sampling rate).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
+from pathlib import Path
 
 import numpy as np
 
-#: Paper, audio parameter table: circular 8-microphone arrays of radius 3.5 cm.
 MICS_PER_ARRAY = 8
 ARRAY_RADIUS_M = 0.035
 #: Paper: array centres on a circle of radius 0.3 m around the workspace centre (simulation).
@@ -80,8 +87,18 @@ class ArrayGeometry:
         )
 
 
-def circular_array(center, radius_m: float = ARRAY_RADIUS_M, n_mics: int = MICS_PER_ARRAY):
-    """(n_mics, 3) positions of a horizontal circular array, microphone 0 on the +x axis."""
+def circular_array(
+    center,
+    radius_m: float = ARRAY_RADIUS_M,
+    n_mics: int = MICS_PER_ARRAY,
+    rotation_rad: float = 0.0,
+    mic_order=None,
+):
+    """(n_mics, 3) positions of a horizontal circular array.
+
+    Microphone ``m`` sits at azimuth ``rotation_rad + 2 pi mic_order[m] / n_mics``; by default
+    (``rotation_rad=0``, identity order) microphone 0 is on the +x axis, counter-clockwise on.
+    """
     center = np.asarray(center, dtype=np.float64)
     if center.shape != (3,):
         raise ValueError(f"center must have shape (3,), got {center.shape}")
@@ -90,13 +107,129 @@ def circular_array(center, radius_m: float = ARRAY_RADIUS_M, n_mics: int = MICS_
     if n_mics < 2:
         raise ValueError(f"n_mics must be >= 2, got {n_mics}")
     phi = 2 * np.pi * np.arange(n_mics) / n_mics
+    if rotation_rad != 0.0:
+        phi = phi + float(rotation_rad)
+    if mic_order is not None:
+        phi = phi[np.asarray(mic_order, dtype=np.int64)]
     return center + radius_m * np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], axis=-1)
 
 
-def _from_centers(centers, radius_m, mics_per_array) -> ArrayGeometry:
+# ----------------------------------------------------------------------------------------------
+
+
+#: Directory of the setup files shipped with the package.
+SETUPS_DIR = Path(__file__).resolve().parent / "setups"
+
+
+def geometry_from_arrays(
+    centers,
+    radius_m=ARRAY_RADIUS_M,
+    mics_per_array: int = MICS_PER_ARRAY,
+    rotations_rad=None,
+    mic_orders=None,
+) -> ArrayGeometry:
+    """Identical circular arrays (see :func:`circular_array`) at ``centers``.
+
+    Args:
+        centers: (n_arrays, 3) array centres in metres.
+        radius_m: array radius, one for all or (n_arrays,).
+        mics_per_array: microphones per array.
+        rotations_rad: (n_arrays,) azimuth of each array's circle position 0 (default 0).
+        mic_orders: (n_arrays, mics_per_array) circle position of each microphone (default
+            identity).
+    """
     centers = np.asarray(centers, dtype=np.float64)
-    mic_pos = np.concatenate([circular_array(c, radius_m, mics_per_array) for c in centers])
-    return ArrayGeometry(mic_pos, centers, len(centers), mics_per_array)
+    n = len(centers)
+    radii = np.broadcast_to(np.asarray(radius_m, np.float64), (n,))
+    rot = np.zeros(n) if rotations_rad is None else np.asarray(rotations_rad, np.float64)
+    orders = [None] * n if mic_orders is None else list(mic_orders)
+    if rot.shape != (n,) or len(orders) != n:
+        raise ValueError(f"need one rotation and one mic order per array ({n} arrays)")
+    mic_pos = np.concatenate(
+        [
+            circular_array(c, float(r), mics_per_array, float(a), o)
+            for c, r, a, o in zip(centers, radii, rot, orders, strict=True)
+        ]
+    )
+    return ArrayGeometry(mic_pos, centers, n, mics_per_array)
+
+
+def sim_centers(
+    center_xy=(5.0, 5.0),
+    z: float = 0.75,
+    n_arrays: int = 4,
+    placement_radius_m: float = PLACEMENT_RADIUS_M,
+    start_angle_rad: float = np.pi / 4,
+) -> np.ndarray:
+    """(n_arrays, 3) array centres of the simulation layout (see :func:`sim_layout`)."""
+    if not 1 <= int(n_arrays) <= 8:
+        raise ValueError(f"n_arrays must be in 1..8, got {n_arrays}")
+    center_xy = np.asarray(center_xy, dtype=np.float64)
+    if center_xy.shape != (2,):
+        raise ValueError(f"center_xy must have 2 entries, got shape {center_xy.shape}")
+    ang = start_angle_rad + 2 * np.pi * np.arange(n_arrays) / n_arrays
+    return np.stack(
+        [
+            center_xy[0] + placement_radius_m * np.cos(ang),
+            center_xy[1] + placement_radius_m * np.sin(ang),
+            np.full(n_arrays, float(z)),
+        ],
+        axis=-1,
+    )
+
+
+def real_centers(center_xy=(0.0, 0.0), z: float = 0.0, width_m: float = 1.2, depth_m: float = 0.6):
+    """(4, 3) array centres of the robot's layout (see :func:`real_layout`)."""
+    if not (width_m > 0 and depth_m > 0):
+        raise ValueError(f"width_m and depth_m must be > 0, got {width_m}, {depth_m}")
+    cx, cy = (float(v) for v in center_xy)
+    hx, hy = width_m / 2, depth_m / 2
+    return np.array(
+        [[cx - hx, cy - hy, z], [cx + hx, cy - hy, z], [cx + hx, cy + hy, z], [cx - hx, cy + hy, z]]
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _shipped_geometry(name: str) -> ArrayGeometry:
+    # Only the geometry fields; audio.calibration.load_setup validates the whole file (tested on
+    # both shipped files).
+    arrays_ = json.loads((SETUPS_DIR / f"{name}.json").read_text())["arrays"]
+    return geometry_from_arrays(
+        [a["center_m"] for a in arrays_],
+        [a.get("radius_m", ARRAY_RADIUS_M) for a in arrays_],
+        len(arrays_[0]["channels"]),
+        [a.get("rotation_rad", 0.0) for a in arrays_],
+        [a.get("mic_order") for a in arrays_],
+    )
+
+
+def _is_default(kw: dict, defaults: dict) -> bool:
+    try:
+        return all(
+            np.array_equal(np.asarray(kw[k], np.float64), np.asarray(v, np.float64))
+            for k, v in defaults.items()
+        )
+    except (TypeError, ValueError):
+        return False
+
+
+_SIM_DEFAULTS = dict(
+    center_xy=(5.0, 5.0),
+    z=0.75,
+    n_arrays=4,
+    placement_radius_m=PLACEMENT_RADIUS_M,
+    array_radius_m=ARRAY_RADIUS_M,
+    mics_per_array=MICS_PER_ARRAY,
+    start_angle_rad=np.pi / 4,
+)
+_REAL_DEFAULTS = dict(
+    center_xy=(0.0, 0.0),
+    z=0.0,
+    width_m=1.2,
+    depth_m=0.6,
+    array_radius_m=ARRAY_RADIUS_M,
+    mics_per_array=MICS_PER_ARRAY,
+)
 
 
 def sim_layout(
@@ -110,6 +243,9 @@ def sim_layout(
 ) -> ArrayGeometry:
     """The simulation layout: ``n_arrays`` arrays at equal intervals on a circle.
 
+    With every argument at its default this is the shipped setup ``sim_circle``; other arguments
+    build the layout from them.
+
     Args:
         center_xy: workspace centre in room coordinates (m).
         z: height of the workspace (table) plane (m).
@@ -120,21 +256,19 @@ def sim_layout(
         start_angle_rad: azimuth of the first array centre about the workspace centre. The default
             (45 deg) keeps the arrays off the robot's x axis (the paper's figure does not give it).
     """
-    if not 1 <= int(n_arrays) <= 8:
-        raise ValueError(f"n_arrays must be in 1..8, got {n_arrays}")
-    center_xy = np.asarray(center_xy, dtype=np.float64)
-    if center_xy.shape != (2,):
-        raise ValueError(f"center_xy must have 2 entries, got shape {center_xy.shape}")
-    ang = start_angle_rad + 2 * np.pi * np.arange(n_arrays) / n_arrays
-    centers = np.stack(
-        [
-            center_xy[0] + placement_radius_m * np.cos(ang),
-            center_xy[1] + placement_radius_m * np.sin(ang),
-            np.full(n_arrays, float(z)),
-        ],
-        axis=-1,
+    kw = dict(
+        center_xy=center_xy,
+        z=z,
+        n_arrays=n_arrays,
+        placement_radius_m=placement_radius_m,
+        array_radius_m=array_radius_m,
+        mics_per_array=mics_per_array,
+        start_angle_rad=start_angle_rad,
     )
-    return _from_centers(centers, array_radius_m, mics_per_array)
+    if _is_default(kw, _SIM_DEFAULTS):
+        return _shipped_geometry("sim_circle")
+    centers = sim_centers(center_xy, z, n_arrays, placement_radius_m, start_angle_rad)
+    return geometry_from_arrays(centers, array_radius_m, mics_per_array)
 
 
 def real_layout(
@@ -147,13 +281,20 @@ def real_layout(
 ) -> ArrayGeometry:
     """The real robot's layout: four arrays at the corners of a ``width_m`` x ``depth_m`` rectangle.
 
-    Corners are ordered (-x, -y), (+x, -y), (+x, +y), (-x, +y) about ``center_xy``.
+    Corners are ordered (-x, -y), (+x, -y), (+x, +y), (-x, +y) about ``center_xy``. With every
+    argument at its default this is the shipped setup ``real_rectangle``; other arguments build
+    the layout from them. A rig's own calibration is a setup file of its own
+    (``audio.calibration.load_setup(path).geometry``).
     """
-    if not (width_m > 0 and depth_m > 0):
-        raise ValueError(f"width_m and depth_m must be > 0, got {width_m}, {depth_m}")
-    cx, cy = (float(v) for v in center_xy)
-    hx, hy = width_m / 2, depth_m / 2
-    centers = np.array(
-        [[cx - hx, cy - hy, z], [cx + hx, cy - hy, z], [cx + hx, cy + hy, z], [cx - hx, cy + hy, z]]
+    kw = dict(
+        center_xy=center_xy,
+        z=z,
+        width_m=width_m,
+        depth_m=depth_m,
+        array_radius_m=array_radius_m,
+        mics_per_array=mics_per_array,
     )
-    return _from_centers(centers, array_radius_m, mics_per_array)
+    if _is_default(kw, _REAL_DEFAULTS):
+        return _shipped_geometry("real_rectangle")
+    centers = real_centers(center_xy, z, width_m, depth_m)
+    return geometry_from_arrays(centers, array_radius_m, mics_per_array)

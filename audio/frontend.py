@@ -29,7 +29,6 @@ Real-World Experiments"); fields marked "our choice" are where the paper is sile
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import functools
 from typing import Any
 
@@ -38,8 +37,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from audio import music, spatial_map, spotforming
+from audio import nmf as nmf_lib
 from audio import stft as stft_lib
 from audio.arrays import ArrayGeometry
+from s2a2_jax.vocab import check_choice
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,27 +129,26 @@ class AudioConfig:
     """Spectrogram rows (frequency, increasing with the row index)."""
     spec_width: int = 224
     """Spectrogram columns (time)."""
+    music_form: str = "subspace"
+    """MUSIC denominator: ``"subspace"`` (``||E_n^H a||^2``, float32 parity with the float64
+    reference also at sharp noise-free peaks) or ``"pair"`` (the microphone-pair quadratic form:
+    one matmul, cheaper, about 1e-2 relative at such peaks). See ``audio.music``."""
+    nmf_precision: str = "highest"
+    """Matmul precision of the NMF and the masked resynthesis: ``"highest"`` (float32) or a
+    tensor-core emulation of float32 (``"bf16x6"``, ``"bf16x3"``, ``"tf32x3"`` on GPUs only; see
+    ``audio.nmf.PRECISIONS``)."""
     batch_chunk: int = 0
     """Process a batch in sequential chunks of this size (0: all at once). Measured: 8 on the CPU
     (cache-sized intermediates, about 25 % faster at batch 64), about 1024 on a GPU (memory)."""
 
     def __post_init__(self):
-        def bad(name, allowed):
-            v = getattr(self, name)
-            close = difflib.get_close_matches(str(v), [str(a) for a in allowed], n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"{name}={v!r} is not valid; allowed: {list(allowed)}{hint}")
-
-        if self.stft_window not in ("hann",):
-            bad("stft_window", ("hann",))
-        if self.doa_normalization not in spatial_map.DOA_NORMALIZATIONS:
-            bad("doa_normalization", spatial_map.DOA_NORMALIZATIONS)
-        if self.map_variant not in spatial_map.MAP_VARIANTS:
-            bad("map_variant", spatial_map.MAP_VARIANTS)
-        if self.peak_mode not in spotforming.PEAK_MODES:
-            bad("peak_mode", spotforming.PEAK_MODES)
-        if self.spec_normalization not in spotforming.SPEC_NORMALIZATIONS:
-            bad("spec_normalization", spotforming.SPEC_NORMALIZATIONS)
+        check_choice("stft_window", self.stft_window, ("hann",))
+        check_choice("doa_normalization", self.doa_normalization, spatial_map.DOA_NORMALIZATIONS)
+        check_choice("map_variant", self.map_variant, spatial_map.MAP_VARIANTS)
+        check_choice("peak_mode", self.peak_mode, spotforming.PEAK_MODES)
+        check_choice("spec_normalization", self.spec_normalization, spotforming.SPEC_NORMALIZATIONS)
+        check_choice("music_form", self.music_form, music.FORMS)
+        check_choice("nmf_precision", self.nmf_precision, nmf_lib.PRECISIONS)
         if self.nfft < 2 or self.nfft % 2 or self.hop < 1 or self.nfft % self.hop:
             raise ValueError(f"need an even nfft divisible by hop, got {self.nfft}, {self.hop}")
         if not 0 < self.window_s <= 10:
@@ -196,11 +196,7 @@ class AudioConfig:
                 spec_normalization="percentile",
             ),
         }
-        if name not in presets:
-            close = difflib.get_close_matches(str(name), list(presets), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"unknown audio preset {name!r}; valid: {list(presets)}{hint}")
-        return presets[name]()
+        return presets[check_choice("audio preset", name, presets)]()
 
     @property
     def n_samples(self) -> int:
@@ -249,20 +245,24 @@ class FrontEnd:
             raise ValueError(f"num_src={cfg.num_src} must be < mics_per_array={m}")
         mic_xy = geometry.mic_xy_per_array()  # (N, M, 2)
         centers = geometry.centers[:, :2]
-        self._mic_xy_rel = (mic_xy - centers[:, None, :]).astype(np.float32)
-        self._centers = centers
-        self._bins = cfg.music_bins()
-        self._azimuths = music.default_azimuths(cfg.n_azimuths)
-        self._steer = music.pair_steering(
-            mic_xy, cfg.fs_hz, cfg.nfft, self._bins, self._azimuths, cfg.c_mps
-        )  # (N, F, n_az, 2P)
+        self.mic_xy_rel = (mic_xy - centers[:, None, :]).astype(np.float32)
+        """(N, M, 2) microphone offsets from the array centres (metres)."""
+        self.centers_xy = centers
+        """(N, 2) array centres (metres)."""
+        self.bins = cfg.music_bins()
+        """(F,) MUSIC frequency bins."""
+        self.azimuths = music.default_azimuths(cfg.n_azimuths)
+        steering = music.subspace_steering if cfg.music_form == "subspace" else music.pair_steering
+        self.steering = steering(mic_xy, cfg.fs_hz, cfg.nfft, self.bins, self.azimuths, cfg.c_mps)
+        """MUSIC steering table of ``music_form``: (N, F, 2M, n_az) or (N, F, n_az, 2P)."""
+        self.precision = nmf_lib.matmul_precision(cfg.nmf_precision)
         center = cfg.map_center_xy
         if center is None:
             center = tuple(float(v) for v in centers.mean(axis=0))
         self.grid = spatial_map.MapGrid(
             tuple(center), cfg.map_size_m, cfg.map_height, cfg.map_width
         )
-        self._tables = spatial_map.projection_tables(
+        self.tables = spatial_map.projection_tables(
             self.grid, centers, cfg.n_azimuths, cfg.d_floor_m, cfg.gamma
         )
         self.n_map_channels = spatial_map.n_map_channels(cfg.map_variant, n)
@@ -270,8 +270,9 @@ class FrontEnd:
         # Built with numpy so that a FrontEnd can be created inside a jit trace.
         rng = np.random.default_rng(cfg.nmf_seed)
         r = cfg.nmf_components
-        self._w_pattern = np.abs(rng.standard_normal((cfg.n_bins, r))).astype(np.float32)
-        self._h_pattern = np.abs(rng.standard_normal((r, self._nt))).astype(np.float32)
+        self.w_pattern = np.abs(rng.standard_normal((cfg.n_bins, r))).astype(np.float32)
+        self.h_pattern = np.abs(rng.standard_normal((r, self._nt))).astype(np.float32)
+        """NMF start patterns (F, R) and (R, N T)."""
 
     # ------------------------------------------------------------------ state
     def init(self, batch: int | None = None) -> dict[str, Any]:
@@ -335,6 +336,32 @@ class FrontEnd:
             return jax.tree.map(merge, out[0]), jax.tree.map(merge, out[1])
         return self._update(state, window)
 
+    def steering_table(self):
+        """The MUSIC steering table as a traced constant.
+
+        The table is MBs; the barrier keeps XLA from constant-folding layout changes of it at
+        every compile (seconds each) without changing what is computed.
+        """
+        return jax.lax.optimization_barrier(jnp.asarray(self.steering))
+
+    def doa_spectrum(self, X):
+        """MUSIC pseudo-spectra of all arrays.
+
+        Args:
+            X: (..., N, M, n_bins, n_frames) complex STFT.
+
+        Returns:
+            (..., N, n_azimuths) float32.
+        """
+        cfg = self.config
+        if cfg.music_form == "subspace":
+            en = music.noise_subspace(X, self.bins, cfg.num_src)
+            return music.spectrum_subspace(en, self.steering_table(), cfg.frequency_normalization)
+        trace, feats = music.noise_projector_features(X, self.bins, cfg.num_src)
+        return music.spectrum_from_features(
+            trace, feats, self.steering_table(), cfg.frequency_normalization
+        )
+
     def _update(self, state, window):
         cfg = self.config
         geo = self.geometry
@@ -345,21 +372,17 @@ class FrontEnd:
         X = stft_lib.stft(window, cfg.nfft, cfg.hop, cfg.stft_window)  # (..., n*m, F, T)
         X = X.reshape(*lead, n, m, cfg.n_bins, cfg.n_frames)
 
-        trace, feats = music.noise_projector_features(X, self._bins, cfg.num_src)
-        # The steering table is tens of MB; the barrier keeps XLA from constant-folding layout
-        # changes of it at every compile (seconds each) without changing what is computed.
-        steer = jax.lax.optimization_barrier(jnp.asarray(self._steer))
-        P = music.spectrum_from_features(trace, feats, steer, cfg.frequency_normalization)
+        P = self.doa_spectrum(X)
         Pbar = spatial_map.normalize_doa(
             P, cfg.doa_normalization, cfg.noise_floor_percentile, cfg.dynamic_range_db
         )  # (..., N, n_az)
-        S = spatial_map.project(Pbar, self._tables, cfg.map_height, cfg.map_width)
+        S = spatial_map.project(Pbar, self.tables, cfg.map_height, cfg.map_width)
 
         row, col = spotforming.find_peak(
             jnp.sum(S, axis=-1), cfg.peak_exponent, cfg.peak_sigma_px, cfg.peak_mode
         )
         peak_xy = self.grid.rowcol_to_xy(row, col)  # (..., 2)
-        d = peak_xy[..., None, :] - jnp.asarray(self._centers, jnp.float32)
+        d = peak_xy[..., None, :] - jnp.asarray(self.centers_xy, jnp.float32)
         azimuth = jnp.arctan2(d[..., 1], d[..., 0])  # (..., N)
 
         # NMF start: a fresh scikit-learn-style random start at the first update (or when the
@@ -374,13 +397,13 @@ class FrontEnd:
         )
         spec, W, H, n_iter = spotforming.spotforming(
             X,
-            self._mic_xy_rel,
+            self.mic_xy_rel,
             azimuth,
             W_prev,
             H_prev,
             usable,
-            w_pattern=self._w_pattern,
-            h_pattern=self._h_pattern,
+            w_pattern=self.w_pattern,
+            h_pattern=self.h_pattern,
             iter_initial=cfg.nmf_iter_initial,
             iter_warm=cfg.nmf_iter_warm,
             fs=cfg.fs_hz,
@@ -397,6 +420,7 @@ class FrontEnd:
             spec_percentiles=cfg.spec_percentiles,
             log_eps=cfg.spec_log_eps,
             out_hw=(cfg.spec_height, cfg.spec_width),
+            precision=self.precision,
         )
 
         new_state = {"W": W, "H": H, "started": jnp.ones(lead, bool)}

@@ -24,6 +24,24 @@ import numpy as np
 #: scikit-learn's zero-denominator replacement (float32 machine epsilon, also for float64 input).
 EPSILON = float(np.finfo(np.float32).eps)
 
+#: Matmul precisions by name: full float32 ("highest") or float32 emulated on tensor cores from
+#: several bf16 / tf32 products ("bf16x6" is close to float32; "bf16x3" and "tf32x3" keep about
+#: 16 and 21 mantissa bits; "tf32x3" exists on GPUs only).
+PRECISIONS = ("highest", "bf16x6", "bf16x3", "tf32x3")
+
+
+def matmul_precision(name: str):
+    """The ``precision=`` argument of ``jnp.matmul`` for a name of :data:`PRECISIONS`."""
+    presets = {
+        "highest": "highest",
+        "bf16x6": jax.lax.DotAlgorithmPreset.BF16_BF16_F32_X6,
+        "bf16x3": jax.lax.DotAlgorithmPreset.BF16_BF16_F32_X3,
+        "tf32x3": jax.lax.DotAlgorithmPreset.TF32_TF32_F32_X3,
+    }
+    if name not in presets:
+        raise ValueError(f"unknown matmul precision {name!r}; allowed: {PRECISIONS}")
+    return presets[name]
+
 
 def _frob(V, W, H, precision):
     WH = jnp.matmul(W, H, precision=precision)

@@ -16,11 +16,12 @@ out. ``SOUNDS`` maps names to the synthesizers.
 
 from __future__ import annotations
 
-import difflib
 import os
 
 import jax.numpy as jnp
 import numpy as np
+
+from s2a2_jax.vocab import check_choice
 
 PEAK = 0.5
 
@@ -116,11 +117,7 @@ SOUNDS = {"A": sound_a, "B": sound_b, "bird": sound_a, "buzzer": sound_b}
 
 def make_sound(name: str, seed: int = 0, fs: int = 16000, duration_s: float = 2.0) -> np.ndarray:
     """Synthesize a registered sound by name (see ``SOUNDS``)."""
-    if name not in SOUNDS:
-        close = difflib.get_close_matches(str(name), list(SOUNDS), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"unknown sound {name!r}; valid names: {sorted(SOUNDS)}{hint}")
-    return SOUNDS[name](seed=seed, fs=fs, duration_s=duration_s)
+    return SOUNDS[check_choice("sound", name, SOUNDS)](seed=seed, fs=fs, duration_s=duration_s)
 
 
 def loop_block(signal, start, length: int):

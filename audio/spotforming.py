@@ -112,6 +112,36 @@ def das_beamform(X, mic_xy_rel, azimuth, fs: float, nfft: int, c: float = 343.0)
     return jnp.mean(w[..., None] * X, axis=-3)
 
 
+def kth_largest(x, k: int):
+    """Exact k-th largest value along the last axis of non-negative float32 ``x``.
+
+    A bisection over the float bit patterns (ordered like the values for non-negative floats): 31
+    counting passes instead of a sort, the same value as ``lax.top_k(x, k)[0][..., -1]``.
+
+    Args:
+        x: (..., n) float32, >= 0 (negative entries and NaN count as 0).
+        k: 1 <= k <= n.
+
+    Returns:
+        (...,) float32.
+    """
+    x = jnp.asarray(x, jnp.float32)
+    if not 1 <= k <= x.shape[-1]:
+        raise ValueError(f"k must be in [1, {x.shape[-1]}], got {k}")
+    bits = jax.lax.bitcast_convert_type(jnp.where(x > 0, x, 0.0), jnp.int32)
+    lo = jnp.zeros(x.shape[:-1], jnp.int32)  # count(bits >= lo) >= k always holds
+    hi = jnp.full(x.shape[:-1], 0x7F800001, jnp.int32)  # one past +inf: never
+
+    def step(_, lh):
+        lo, hi = lh
+        mid = lo + (hi - lo) // 2
+        ok = jnp.sum((bits >= mid[..., None]).astype(jnp.int32), axis=-1) >= k
+        return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+
+    lo, _ = jax.lax.fori_loop(0, 31, step, (lo, hi))
+    return jax.lax.bitcast_convert_type(lo, jnp.float32)
+
+
 def nmf_mask(H, n_arrays: int, threshold: float, max_ratio: float):
     """Binary mask of the components common to all arrays (eqs. for Z and B).
 
@@ -134,7 +164,7 @@ def nmf_mask(H, n_arrays: int, threshold: float, max_ratio: float):
     B = Zt > threshold
     ratio = jnp.mean(B.astype(jnp.float32), axis=(-2, -1))
     k = max(1, int(np.floor(max_ratio * r * t)))
-    kth = jax.lax.top_k(Zt.reshape(*Zt.shape[:-2], r * t), k)[0][..., -1]
+    kth = kth_largest(Zt.reshape(*Zt.shape[:-2], r * t), k)
     B_cap = Zt >= kth[..., None, None]
     B = jnp.where((ratio > max_ratio)[..., None, None], B_cap & B, B)
     return B.astype(jnp.float32)
@@ -231,21 +261,98 @@ def spotforming(
             ``sqrt(mean(V) / R) * pattern`` (scikit-learn's random-init scale) with
             ``iter_initial`` iterations.
         w_pattern, h_pattern: (F, R), (R, N T) non-negative start patterns.
-        Other keywords: the AudioConfig fields of the same meaning.
+        Other keywords: the AudioConfig fields of the same meaning; ``precision``: the matmul
+            precision (:func:`audio.nmf.matmul_precision`).
 
     Returns:
         ``(spectrogram, W, H, n_iter)``: (..., out_h, out_w) in [0, 1] and the NMF result.
     """
-    Y = das_beamform(X, mic_xy_rel, azimuth, fs, nfft, c)  # (..., N, F, T)
-    n = Y.shape[-3]
+    Y, mag, V = beamformed_magnitudes(X, mic_xy_rel, azimuth, fs, nfft, c)
+    W0, H0, max_iter = nmf_start(
+        V, W_prev, H_prev, warm, w_pattern, h_pattern, iter_initial, iter_warm
+    )
+    W, H, n_iter = nmf_lib.nmf(V, W0, H0, max_iter, nmf_tol, precision=precision)
+    spec = masked_spectrogram(
+        Y,
+        mag,
+        W,
+        H,
+        n_samples=n_samples,
+        nfft=nfft,
+        hop=hop,
+        window=window,
+        threshold=threshold,
+        max_ratio=max_ratio,
+        spec_bins=spec_bins,
+        spec_norm=spec_norm,
+        spec_percentiles=spec_percentiles,
+        log_eps=log_eps,
+        out_hw=out_hw,
+        precision=precision,
+    )
+    return spec, W, H, n_iter
+
+
+def beamformed_magnitudes(X, mic_xy_rel, azimuth, fs: float, nfft: int, c: float = 343.0):
+    """Delay-and-sum outputs and the NMF input built from them.
+
+    Args:
+        X, mic_xy_rel, azimuth, fs, nfft, c: as :func:`das_beamform`.
+
+    Returns:
+        ``(Y, mag, V)``: (..., N, F, T) complex beamformer outputs, their magnitudes, and
+        (..., F, N T) the magnitudes of all arrays concatenated along time.
+    """
+    Y = das_beamform(X, mic_xy_rel, azimuth, fs, nfft, c)
     mag = jnp.abs(Y)
-    V = jnp.concatenate([mag[..., a, :, :] for a in range(n)], axis=-1)  # (..., F, N T)
+    V = jnp.concatenate([mag[..., a, :, :] for a in range(Y.shape[-3])], axis=-1)
+    return Y, mag, V
+
+
+def nmf_start(V, W_prev, H_prev, warm, w_pattern, h_pattern, iter_initial: int, iter_warm: int):
+    """NMF start factors and iteration caps: the previous factors, or a scaled fixed pattern.
+
+    Returns:
+        ``(W0, H0, max_iter)``: (..., F, R), (..., R, N T) and (...,) int32.
+    """
     scale = jnp.sqrt(jnp.mean(V, axis=(-2, -1)) / W_prev.shape[-1])[..., None, None]
     u = jnp.asarray(warm)[..., None, None]
     W0 = jnp.where(u, W_prev, scale * jnp.asarray(w_pattern))
     H0 = jnp.where(u, H_prev, scale * jnp.asarray(h_pattern))
     max_iter = jnp.where(warm, iter_warm, iter_initial).astype(jnp.int32)
-    W, H, n_iter = nmf_lib.nmf(V, W0, H0, max_iter, nmf_tol, precision=precision)
+    return W0, H0, max_iter
+
+
+def masked_spectrogram(
+    Y,
+    mag,
+    W,
+    H,
+    *,
+    n_samples: int,
+    nfft: int,
+    hop: int,
+    window,
+    threshold: float,
+    max_ratio: float,
+    spec_bins: int,
+    spec_norm: str,
+    spec_percentiles,
+    log_eps: float,
+    out_hw: tuple[int, int],
+    precision="highest",
+):
+    """Mask of the common components, masked resynthesis, log spectrogram and resize.
+
+    Args:
+        Y, mag: (..., N, F, T) beamformer outputs and magnitudes (:func:`beamformed_magnitudes`).
+        W, H: (..., F, R), (..., R, N T) NMF factors.
+        Other keywords: as :func:`spotforming`.
+
+    Returns:
+        (..., out_h, out_w) float32 in [0, 1].
+    """
+    n = Y.shape[-3]
     B = nmf_mask(H, n, threshold, max_ratio)  # (..., R, T)
     t = B.shape[-1]
     Hc = H.reshape(*H.shape[:-1], n, t)  # (..., R, N, T)
@@ -255,4 +362,4 @@ def spotforming(
     y = stft_lib.istft(Ymean, n_samples, nfft, hop, window)
     Yhat = stft_lib.stft(y, nfft, hop, window)
     G = log_spectrogram(Yhat, spec_bins, spec_norm, spec_percentiles, log_eps)
-    return resize(G, *out_hw), W, H, n_iter
+    return resize(G, *out_hw)

@@ -7,6 +7,7 @@ Usage::
     python -m benchmarks.audio_frontend                      # CPU quick defaults
     python -m benchmarks.audio_frontend --batches 1,64,512,1024,4096 --chunk 1024   # GPU
     python -m benchmarks.audio_frontend --accuracy --n-positions 50
+    python -m benchmarks.audio_frontend --music-form pair --nmf-precision bf16x6   # fast options
 
 The reference is the same pipeline built from ``pyroomacoustics.doa.MUSIC``,
 ``sklearn.decomposition.NMF`` (warm start, 15 iterations), pyroomacoustics' STFT and numpy/scipy,
@@ -344,13 +345,13 @@ def bench_accuracy(args, cfg, geom):
         st = fe.init(b)
         return spotforming.spotforming(
             X,
-            fe._mic_xy_rel,
+            fe.mic_xy_rel,
             jnp.arctan2(d[..., 1], d[..., 0]),
             st["W"],
             st["H"],
             st["started"],
-            w_pattern=fe._w_pattern,
-            h_pattern=fe._h_pattern,
+            w_pattern=fe.w_pattern,
+            h_pattern=fe.h_pattern,
             iter_initial=cfg.nmf_iter_initial,
             iter_warm=cfg.nmf_iter_warm,
             fs=cfg.fs_hz,
@@ -457,6 +458,8 @@ def main(argv=None):
     ap.add_argument("--no-real", action="store_true", help="skip the one-core robot preset run")
     ap.add_argument("--no-speed", action="store_true", help="skip the speed table")
     ap.add_argument("--music-bin-step", type=int, default=1, help="AudioConfig.music_bin_step")
+    ap.add_argument("--music-form", default="subspace", help="AudioConfig.music_form")
+    ap.add_argument("--nmf-precision", default="highest", help="AudioConfig.nmf_precision")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="audio_frontend", help="results JSON name")
     ap.add_argument("--_real-child", action="store_true", help=argparse.SUPPRESS)
@@ -482,6 +485,8 @@ def main(argv=None):
         frontend.AudioConfig.preset("sim"),
         batch_chunk=args.chunk,
         music_bin_step=args.music_bin_step,
+        music_form=args.music_form,
+        nmf_precision=args.nmf_precision,
     )
     geom = arrays.sim_layout()
     rng = np.random.default_rng(args.seed)

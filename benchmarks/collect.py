@@ -16,7 +16,7 @@ and, in the same run, MuJoCo's C engine stepping the same model on one core (ref
 physics column). From these, the projected time to collect the paper's largest dataset (L&I:
 200 episodes, two 224 px cameras; episodes are capped at 700 steps, the expert ends them
 earlier) per stage and in total. Then the loader: a few episodes collected here end to end with
-``data.collect`` (compile included), the bytes per stored step and the size this gives for the
+``collect.collect`` (compile included), the bytes per stored step and the size this gives for the
 paper's L&I dataset, and batches per second of ``data.Sampler`` (ACT's window shapes).
 
 Results are written after every batch size, so a run cut short still leaves its rows.
@@ -131,11 +131,11 @@ def projection(r: dict, n_steps: float) -> dict:
 
 
 def bench_loader(task: str, size: int, episodes: int, steps: int, overrides: dict) -> dict:
-    from s2a2_jax import data
+    from s2a2_jax import collect, data
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        root = data.collect(
+        root = collect.collect(
             task,
             episodes,
             0,

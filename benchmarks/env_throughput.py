@@ -82,7 +82,7 @@ def main(argv=None):
     env = envs.make(args.task, **overrides)
     c_rate = mujoco_c_steps_per_s(env, 300)
     try:
-        importlib.import_module("envs.render")
+        importlib.import_module("envs.camera")
         have_render = True
     except ImportError:
         have_render = False

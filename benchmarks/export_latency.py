@@ -97,7 +97,7 @@ def bench_policy(name, args, batch):
 
     import policies
     from policies import base
-    from s2a2_jax.export import torch_modules as tm
+    from s2a2_jax.export import twins
 
     kw = {}
     if name == "diffusion" and args.diffusion_sampler == "ddim":
@@ -130,7 +130,7 @@ def bench_policy(name, args, batch):
         res["frontend"] = time_fn(lambda: pol._frontend.update(st, raw["audio"]), **rep)
         res["frontend_device"] = pol._frontend.device
     hist = {k: v.repeat_interleave(batch, 0) for k, v in pol.history.hist.items()}
-    shapes = tm.noise_shapes(pol.cfg, batch)
+    shapes = twins.noise_shapes(pol.cfg, batch)
     noise = [torch.randn(s, device=args.device) for s in shapes.values()]
 
     def chunk():

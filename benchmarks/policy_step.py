@@ -9,10 +9,9 @@ the compiled program; utilization = FLOPs / median time / the device's dense pea
 ``lax.scan``/while body once, so Diffusion's sampling FLOPs (a 100-step loop) are a per-step
 figure, not per chunk. ``compile_s`` in the JSON is the first call after an explicit AOT compile.
 
-Reference (DESIGN.md): LeRobot 0.6.1's ACT at the paper's config (two 224 x 224 cameras, chunk
-100, fp32, baseline inputs) on one H100, eager: 75.6 ms per training step at batch 64 and 12.5 ms
-per inferred chunk at batch 8; the target is 3x faster (<= 25 ms, <= 4 ms). Ratios are printed
-for ACT when the device is an H100 and the preset is ``paper``.
+Reference (:data:`LEROBOT_H100_ACT`): LeRobot 0.6.1's ACT at the paper's config (two 224 x 224
+cameras, chunk 100, fp32, baseline inputs) on one H100, eager; the target is 3x faster than it.
+Ratios are printed for ACT when the device is an H100 and the preset is ``paper``.
 
 Usage::
 
@@ -36,6 +35,7 @@ import policies  # noqa: E402
 from benchmarks._harness import parse_batches, print_table, time_fn, write_json  # noqa: E402
 from policies import base  # noqa: E402
 
+#: LeRobot 0.6.1's ACT on one H100 (eager): ms per training step and per inferred chunk, by batch.
 LEROBOT_H100_ACT = {"train_ms": {8: 45.8, 64: 75.6}, "infer_ms": {8: 12.5}}
 PEAK_TFLOPS = {  # dense, per device kind substring: (tf32/fp32 matmul, bf16)
     "H100": (494.7, 989.4),

@@ -1,7 +1,7 @@
 """Camera renders per second of the JAX ray-cast renderer (``envs.render``) vs. MuJoCo C.
 
 One render = both cameras (``front``, ``side``) of one environment state at H x W, RGB uint8
-(``envs.render.render_data``), batched with ``jax.vmap`` (GPU) or ``jax.lax.map`` (CPU, where the
+(``envs.camera.render_data``), batched with ``jax.vmap`` (GPU) or ``jax.lax.map`` (CPU, where the
 measured vmap penalty makes a sequential loop inside one program faster); ``--batch-mode``
 chooses, ``auto`` picks by backend. States are 8 distinct random arm/object poses (C
 ``mj_forward``) tiled to the batch: the cost does not depend on the pose.
@@ -37,7 +37,7 @@ from mujoco import mjx  # noqa: E402
 
 from benchmarks._harness import parse_batches, print_table, time_fn, write_json  # noqa: E402
 
-R = importlib.import_module("envs.render")
+R = importlib.import_module("envs.camera")
 
 
 def load_model(task: str):

@@ -2,23 +2,18 @@
 
 ``envs.names()`` lists the tasks, ``envs.make(name, **overrides)`` builds one (overrides are
 fields of ``envs.tasks.TaskConfig``), and ``envs.render(env, state, size=(H, W))`` draws the
-``front`` and ``side`` cameras (implemented in ``envs/render.py``, imported on first call).
+``front`` and ``side`` cameras (the renderer is ``envs.camera``, imported on first call).
 Importing this package imports neither mujoco nor torch; ``make`` imports mujoco and JAX.
 """
 
 from __future__ import annotations
 
-import difflib
-import sys
-import types
-
-#: Task names, in the paper's order.
-_TASKS = ("localization", "identification", "li", "exploratory")
+from s2a2_jax.vocab import TASKS, check_choice
 
 
 def names() -> tuple[str, ...]:
-    """The registered task names."""
-    return _TASKS
+    """The registered task names, in the paper's order (``s2a2_jax.vocab.TASKS``)."""
+    return TASKS
 
 
 def make(name: str, **overrides):
@@ -31,45 +26,20 @@ def make(name: str, **overrides):
     Raises:
         ValueError: unknown task name (lists the valid ones and the closest) or bad override.
     """
-    if name not in _TASKS:
-        close = difflib.get_close_matches(str(name), _TASKS, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"unknown task {name!r}; valid tasks: {list(_TASKS)}{hint}")
+    check_choice("task", name, TASKS)
     from envs import tasks
 
     return tasks.make_task(name, **overrides)
 
 
 def render(env, state, size=(96, 96)):
-    """RGB images of the ``front`` and ``side`` cameras: uint8 (2, H, W, 3).
+    """RGB images of the ``front`` and ``side`` cameras: uint8 (2, H, W, 3) for one state.
 
-    Delegates to ``envs.render.render`` (the module ``envs/render.py``), imported on first call.
+    Leading batch axes of ``state`` are vmapped over. Delegates to ``envs.camera.render``.
     """
-    import importlib
+    from envs import camera
 
-    mod = importlib.import_module("envs.render")
-    return mod.render(env, state, size)
-
-
-class _CallableModule(types.ModuleType):
-    """A module that can be called like its own ``render`` function."""
-
-    def __call__(self, env, state, size=(96, 96)):
-        return self.render(env, state, size)
-
-
-class _EnvsPackage(types.ModuleType):
-    # Importing the submodule ``envs.render`` makes Python set the package attribute ``render``
-    # to that module, hiding the ``render`` function above. Make that module callable instead,
-    # so ``envs.render(env, state, size)`` works however the submodule was first imported.
-    def __setattr__(self, name, value):
-        if name == "render" and isinstance(value, types.ModuleType):
-            if not isinstance(value, _CallableModule):
-                value.__class__ = _CallableModule
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _EnvsPackage
+    return camera.render(env, state, size)
 
 
 __all__ = ["make", "names", "render"]

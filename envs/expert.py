@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import ik, scene
+from s2a2_jax.vocab import check_choice
 
 __all__ = [
     "PHASE_NAMES",
@@ -81,7 +82,7 @@ _CLOSED = (GRASP, LIFT, SHAKE, PLACE, CARRY, LOWER)
 #: Phases in which the held object must follow the hand (checked to diagnose drops).
 _HOLDING = (LIFT, SHAKE, PLACE, CARRY, LOWER)
 
-#: Panda maximum joint speeds (rad/s), DESIGN.md.
+#: Panda maximum joint speeds (rad/s), from the Franka Emika Panda datasheet.
 PANDA_MAX_JOINT_SPEED = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)
 
 
@@ -460,14 +461,9 @@ class Expert:
 
 def make_expert(env, config: ExpertConfig | None = None, **overrides) -> Expert:
     """The scripted expert of ``env``'s task; ``overrides`` replace ``ExpertConfig`` fields."""
-    import difflib
-
     fields = {f.name for f in dataclasses.fields(ExpertConfig)}
     for k in overrides:
-        if k not in fields:
-            close = difflib.get_close_matches(k, sorted(fields), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"unknown ExpertConfig field {k!r}; valid: {sorted(fields)}{hint}")
+        check_choice("ExpertConfig field", k, sorted(fields))
     config = dataclasses.replace(config or ExpertConfig(), **overrides)
     return Expert(env, config)
 
@@ -489,10 +485,10 @@ def rollout(
 ) -> dict[str, Any]:
     """One expert episode, as one flat ``lax.scan`` over physics steps (jittable, vmappable).
 
-    The expert acts on the first physics substep of each control step and the env's bookkeeping
-    runs on the last, so the episode equals ``env.step`` applied once per action; a single loop
-    around MJX's solver loop runs much faster on the CPU than a control-step loop around the
-    substep loop (see ``envs.tasks.rollout_one``).
+    ``env.scan_steps`` runs it: the expert acts on the first physics substep of each control
+    step and the env's bookkeeping is kept from the last, so the episode is ``env.step`` applied
+    once per action (up to float32 rounding); a single loop around MJX's solver loop runs much
+    faster on the CPU than a control-step loop around the substep loop.
 
     The env is reset with exactly ``key`` (so ``env.reset(key)`` and the returned actions replay
     the episode); the expert's choices use ``fold_in(key, 1)``. The scan always runs ``n_steps``
@@ -528,52 +524,27 @@ def rollout(
     n_steps = int(n_steps)
     if n_steps < 1:
         raise ValueError(f"n_steps must be >= 1, got {n_steps}")
-    from mujoco import mjx
-
     ex = _expert_for(env, config)
     state0 = env.reset(key)
     es0 = ex.init(state0, jax.random.fold_in(key, 1))
-    n_sub = int(env.n_substeps)
-    select = lambda c, a, b: jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
 
-    # ONE flat scan over physics steps (XLA on CPU runs a control-step scan around the substep
-    # scan around MJX's solver loop far slower per physics step; see envs.tasks.rollout_one).
-    # The expert acts on the first substep of each control step; the env's bookkeeping
-    # (``env._finish``) is kept on the last one, so the result equals ``env.step`` per action.
-    def body(carry, k):
-        state, es, data, action, bad, phase = carry
-        first, last = k == 0, k == n_sub - 1
-        phase = jnp.where(first, es.phase, phase)  # the phase that chose this step's action
-        es_new, a_new = ex.act(es, state)
-        live = state.done <= 0
-        # Freeze the expert too once the episode has ended (keeps the phase of the ending).
-        es_next = select(first & live, es_new, es)
-        action = jnp.where(first, a_new, action)
-        ctrl, b_new = env._control(state, action)
-        bad = jnp.where(first, b_new, bad)
-        data = mjx.step(env.mjx_model, data.replace(ctrl=ctrl))
-        nstate = env._finish(state, data, bad)
-        rec = {
-            "obs": state.obs,
+    def record(before, es, action, after):
+        return {
+            "obs": before.obs,
             "actions": action,
-            "phase": phase,
-            "source_pos": state.info["source_pos"],
-            "source_active": jnp.asarray(state.info["source_active"], bool),
-            "sound_id": state.info["sound_id"],
-            "object_pos": state.info["object_pos"],
-            "done": nstate.done > 0,
-            "reward": nstate.reward,
+            "phase": es.phase,  # the phase that chose this step's action
+            "source_pos": before.info["source_pos"],
+            "source_active": jnp.asarray(before.info["source_active"], bool),
+            "sound_id": before.info["sound_id"],
+            "object_pos": before.info["object_pos"],
+            "done": after.done > 0,
+            "reward": after.reward,
         }
-        state = select(last, nstate, state)
-        data = select(last, nstate.data, data)
-        return (state, es_next, data, action, bad, phase), rec
 
-    ks = jnp.tile(jnp.arange(n_sub, dtype=jnp.int32), n_steps)
-    init = (state0, es0, state0.data, jnp.zeros((9,), jnp.float32), jnp.zeros((), bool), es0.phase)
-    (state, es, *_), traj = jax.lax.scan(body, init, ks)
-    # Every field is constant within a control step except the "after" ones (done, reward),
-    # which are final on its last substep.
-    traj = jax.tree_util.tree_map(lambda x: x[n_sub - 1 :: n_sub], traj)
+    # One flat scan over physics steps; the expert's memory is frozen once the episode has
+    # ended (keeps the phase of the ending).
+    policy = lambda es, state, _x: ex.act(es, state)
+    (state, es), traj = env.scan_steps(state0, policy, es0, length=n_steps, record=record)
     m = state.metrics
     success = m["success"] > 0
     done = traj["done"]

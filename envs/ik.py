@@ -16,13 +16,13 @@ Kinematics, two interchangeable sources (tests check both against MuJoCo C's ``m
 ``mj_jacSite``):
 
 - ``mjx_model=..., mjx_data=...``: ``mjx.kinematics`` + ``mjx.com_pos`` on the full model and
-  ``mjx.jac`` (DESIGN.md's recipe); other joints keep their values from ``mjx_data``.
+  ``mjx.jac``; other joints keep their values from ``mjx_data``.
 - default: the chain's own forward kinematics, the same recursion as ``mj_kinematics`` on the
-  path from the world to the site only, with geometric Jacobian columns. Deliberate deviation
-  from DESIGN.md's recipe for speed: an MJX kinematics pass recomputes every body, geom and site
-  of the scene, which made each IK iteration cost about as much as a physics step on the CPU;
-  the chain's own pass is a handful of 3x3 products. It needs every joint on the path to belong
-  to the chain (``Chain.has_fk``), as for the Panda arm.
+  path from the world to the site only, with geometric Jacobian columns. It is the default for
+  speed: an MJX kinematics pass recomputes every body, geom and site of the scene, which makes
+  each IK iteration cost about as much as a physics step on the CPU, while the chain's own pass
+  is a handful of 3x3 products. It needs every joint on the path to belong to the chain
+  (``Chain.has_fk``), as for the Panda arm.
 
 Quaternions are MuJoCo's ``(w, x, y, z)``; rotations act on column vectors in the world frame.
 """
@@ -35,6 +35,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from s2a2_jax.vocab import unknown
 
 __all__ = [
     "Chain",
@@ -255,18 +257,13 @@ def make_chain(mj_model, site: str, joints: list[str] | tuple[str, ...]) -> Chai
         ValueError: an unknown site/joint name (with the valid names and the closest match), a
             joint that is not hinge/slide, has no limits, or does not move the site.
     """
-    import difflib
-
     import mujoco
 
     def _lookup(objtype, name, count, what):
         idx = mujoco.mj_name2id(mj_model, objtype, name)
         if idx < 0:
             valid = [mujoco.mj_id2name(mj_model, objtype, i) for i in range(count)]
-            valid = [v for v in valid if v]
-            close = difflib.get_close_matches(name, valid, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"unknown {what} {name!r}; valid: {valid}{hint}")
+            raise unknown(what, name, [v for v in valid if v])
         return idx
 
     hinge, slide = int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)

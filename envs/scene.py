@@ -40,11 +40,12 @@ its own objects and boxes.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import os
 from collections.abc import Sequence
 
 import numpy as np
+
+from s2a2_jax.vocab import check_choice
 
 ASSET_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 SCENE_XML = os.path.join(ASSET_DIR, "scene.xml")
@@ -110,10 +111,7 @@ SPAWN_Y_M = (4.83, 5.17)
 def _check_subset(kind: str, names: Sequence[str], valid: Sequence[str]) -> tuple[str, ...]:
     names = tuple(names)
     for n in names:
-        if n not in valid:
-            close = difflib.get_close_matches(str(n), valid, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"unknown {kind} {n!r}; valid: {list(valid)}{hint}")
+        check_choice(kind, n, valid)
     if len(set(names)) != len(names) or not names:
         raise ValueError(f"{kind}s must be a non-empty list of distinct names, got {names}")
     # keep the canonical order so ids do not depend on the caller's order

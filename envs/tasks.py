@@ -46,7 +46,6 @@ State.reward: 1.0 on the control step at which the episode succeeds, else 0.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 
 import jax
 import jax.numpy as jnp
@@ -54,6 +53,7 @@ import numpy as np
 
 from envs import scene
 from envs.base import Env, State
+from s2a2_jax.vocab import TASKS, check_choice
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,12 +129,15 @@ class TaskSpec:
     """Emission only while the target moves."""
 
 
-TASKS: dict[str, TaskSpec] = {
+#: What distinguishes each task of ``s2a2_jax.vocab.TASKS``, in the same order.
+SPECS: dict[str, TaskSpec] = {
     "localization": TaskSpec(("obj_a", "obj_b"), ("box_a",), 1, False),
     "identification": TaskSpec(("obj_a",), ("box_a", "box_b"), 2, False),
     "li": TaskSpec(("obj_a", "obj_b"), ("box_a", "box_b"), 2, False),
     "exploratory": TaskSpec(("obj_a", "obj_b"), ("box_a",), 1, True),
 }
+if tuple(SPECS) != TASKS:
+    raise RuntimeError(f"envs.tasks.SPECS {tuple(SPECS)} do not match vocab.TASKS {TASKS}")
 
 _N_CANDIDATES = 32  # object-layout candidates drawn at reset; the first valid one is used
 
@@ -152,12 +155,9 @@ class S2A2Task(Env):
     def __init__(self, name: str, config: TaskConfig | None = None):
         from mujoco import mjx
 
-        if name not in TASKS:
-            close = difflib.get_close_matches(str(name), list(TASKS), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"unknown task {name!r}; valid tasks: {list(TASKS)}{hint}")
+        check_choice("task", name, TASKS)
         self.name = name
-        self.spec = TASKS[name]
+        self.spec = SPECS[name]
         self.config = config or TaskConfig()
         cfg = self.config
         self._ctrl_dt = float(cfg.ctrl_dt)
@@ -314,22 +314,13 @@ class S2A2Task(Env):
         metrics = {"success": zero, "failure": zero, "error": zero, "timeout": zero}
         return State(data, self._obs(data), zero, zero, metrics, info)
 
-    def step(self, state: State, action: jax.Array) -> State:
-        """One control step (``n_substeps`` physics steps) holding the position command.
-
-        Args:
-            state: current State.
-            action: (9,) joint targets (rad) and finger openings (m); clipped to the limits.
-
-        Returns:
-            The next State; unchanged if ``state.done`` was already 1.
-        """
-        ctrl, bad_action = self._control(state, action)
-        data = self._physics(state.data, ctrl)
-        return self._finish(state, data, bad_action)
-
     def _control(self, state: State, action: jax.Array):
-        """(clipped ctrl (9,), bad_action ()) for a position command."""
+        """(clipped ctrl (9,), bad_action ()) for a position command.
+
+        ``Env.step`` calls this and ``_finish`` around the physics substeps: ``step(state,
+        action)`` takes (9,) joint targets (rad) and finger openings (m), clipped to the limits,
+        and returns the next State, unchanged if ``state.done`` was already 1.
+        """
         action = jnp.asarray(action, jnp.float32)
         if action.shape != (9,):
             raise ValueError(f"action must have shape (9,), got {action.shape}")
@@ -396,10 +387,7 @@ def make_task(name: str, **overrides) -> S2A2Task:
     """Builds task ``name`` with ``TaskConfig`` fields replaced by ``overrides``."""
     fields = {f.name for f in dataclasses.fields(TaskConfig)}
     for k in overrides:
-        if k not in fields:
-            close = difflib.get_close_matches(k, sorted(fields), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"unknown TaskConfig field {k!r}; valid: {sorted(fields)}{hint}")
+        check_choice("TaskConfig field", k, sorted(fields))
     return S2A2Task(name, TaskConfig(**overrides))
 
 
@@ -461,42 +449,20 @@ def rollout(env: S2A2Task, state: State, actions: jax.Array, batch: str = "vmap"
 
 
 def _flat_rollout_fn(env: S2A2Task, batch: str):
-    """One environment's rollout as ONE scan over physics steps.
+    """One environment's rollout as ONE scan over physics steps (``Env.scan_steps``).
 
     XLA on CPU runs a loop nested in another loop (a scan over control steps around the
-    substep scan, both around MJX's solver loop) about 30x slower per physics step than a single
-    flat loop (measured here: 14 ms vs 0.5 ms). So the control bookkeeping runs inside the
-    physics loop, selected on the last substep of each control step; the result equals
-    ``env.step`` applied T times.
+    substep scan, both around MJX's solver loop) far slower per physics step than a single flat
+    loop; it runs the operations of ``env.step`` applied T times (equal up to float32 rounding).
     """
-    from mujoco import mjx
-
-    n = env.n_substeps
 
     def one(state: State, actions):
-        t = actions.shape[0]
-        sub = jnp.tile(jnp.arange(n), t)
-        acts = jnp.repeat(actions, n, axis=0)
-
-        def body(carry, x):
-            state, data, ctrl, bad = carry
-            a, k = x
-            c_new, b_new = env._control(state, a)
-            first = k == 0
-            ctrl = jnp.where(first, c_new, ctrl)
-            bad = jnp.where(first, b_new, bad)
-            data = mjx.step(env.mjx_model, data.replace(ctrl=ctrl))
-            nxt = env._finish(state, data, bad)
-            last = k == n - 1
-            state = jax.tree_util.tree_map(lambda new, old: jnp.where(last, new, old), nxt, state)
-            data = jax.tree_util.tree_map(
-                lambda new, old: jnp.where(last, new, old), nxt.data, data
-            )
-            return (state, data, ctrl, bad), _trajectory(nxt)
-
-        init = (state, state.data, state.data.ctrl, jnp.zeros((), bool))
-        (state, _, _, _), traj = jax.lax.scan(body, init, (acts, sub))
-        traj = jax.tree_util.tree_map(lambda x: x[n - 1 :: n], traj)
+        (state, _), traj = env.scan_steps(
+            state,
+            lambda carry, _state, action: (carry, action),
+            xs=actions,
+            record=lambda _before, _carry, _action, after: _trajectory(after),
+        )
         return state, traj
 
     if batch == "one":

@@ -8,7 +8,7 @@ Usage::
     loss, metrics = model.loss(cfg.fake_batch(2, jax.random.key(1)), jax.random.key(2))
 
 The registry maps names to lazily imported ``"module:ConfigClass"`` entries, so importing this
-package imports no model code. The contract every config/model follows is documented in
+package imports no model code (nor jax). The contract every config/model follows is documented in
 :mod:`policies.base`.
 """
 
@@ -17,7 +17,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from policies.base import CONDITIONS, unknown
+from s2a2_jax import vocab
 
 #: name -> "module:ConfigClass" (imported on first use).
 REGISTRY: dict[str, str] = {
@@ -26,6 +26,8 @@ REGISTRY: dict[str, str] = {
     "vqbet": "policies.vqbet:VQBeTConfig",
     "pi0": "policies.pi0:Pi0Config",
 }
+if tuple(REGISTRY) != vocab.POLICIES:  # one list of policies: the vocabulary's
+    raise ImportError(f"policies.REGISTRY {list(REGISTRY)} != {vocab.POLICIES}")
 
 
 def names() -> list[str]:
@@ -35,14 +37,12 @@ def names() -> list[str]:
 
 def conditions() -> list[str]:
     """Input conditions (paper Sec. 4.1)."""
-    return list(CONDITIONS)
+    return list(vocab.CONDITIONS)
 
 
 def config_class(name: str):
     """The config class registered as ``name`` (imports its module)."""
-    if name not in REGISTRY:
-        raise unknown("policy", name, REGISTRY)
-    mod, cls = REGISTRY[name].split(":")
+    mod, cls = REGISTRY[vocab.check_choice("policy", name, REGISTRY)].split(":")
     return getattr(importlib.import_module(mod), cls)
 
 

@@ -32,16 +32,16 @@ from flax import nnx
 from policies import base
 from policies.base import OPTIMIZER_PRESETS, OptimizerPreset, PolicyConfig
 from policies.encoders import (
+    NORMS,
     ConvTokens,
-    Linear,
     ResNet18,
     as_images,
-    init_normal,
-    init_uniform,
     load_torchvision_resnet18,
     modality_channels,
     sinusoidal_1d,
 )
+from policies.layers import Linear, dropout, init_normal, init_uniform
+from s2a2_jax.vocab import check_choice
 
 # --------------------------------------------------------------------------------------------
 # Transformer pieces
@@ -49,7 +49,8 @@ from policies.encoders import (
 
 
 class KeySeq:
-    """Deterministic stream of keys from one key (``fold_in`` with a counter)."""
+    """Deterministic stream of keys from one key (``fold_in`` with a counter); each call gives
+    the next key, so it can be passed as :func:`policies.layers.dropout`'s ``key``."""
 
     def __init__(self, key):
         self.key = key
@@ -58,14 +59,6 @@ class KeySeq:
     def __call__(self):
         self.i += 1
         return jax.random.fold_in(self.key, self.i)
-
-
-def dropout(x, rate: float, keys: KeySeq | None):
-    """Inverted dropout; ``keys=None`` means inference (identity)."""
-    if keys is None or rate <= 0.0:
-        return x
-    keep = jax.random.bernoulli(keys(), 1.0 - rate, x.shape)
-    return jnp.where(keep, x / (1.0 - rate), 0).astype(x.dtype)
 
 
 def _xavier(rngs, d_in, d_out, dtype):
@@ -200,9 +193,9 @@ class ACTConfig(PolicyConfig):
     """beta_KL."""
     dropout: float = 0.1
     """Transformer dropout."""
-    backbone_width: int = 64
-    """ResNet-18 stem width (64 = torchvision)."""
-    backbone_norm: str = "frozen_bn"
+    resnet_width: int = 64
+    """ResNet-18 stem width of every encoder (64 = torchvision; stages are w, 2w, 4w, 8w)."""
+    resnet_norm: str = "frozen_bn"
     """Norm of the RGB ResNet-18."""
     acoustic_norm: str = "frozen_bn"
     """Norm of the spatial-map and spectrogram ResNet-18s (same constructor, from scratch)."""
@@ -222,6 +215,8 @@ class ACTConfig(PolicyConfig):
             raise ValueError(f"ACT uses one observation step, got n_obs_steps={self.n_obs_steps}")
         if self.dim_model % self.n_heads:
             raise ValueError(f"dim_model {self.dim_model} not divisible by n_heads {self.n_heads}")
+        check_choice("resnet_norm", self.resnet_norm, NORMS)
+        check_choice("acoustic_norm", self.acoustic_norm, NORMS)
 
     @classmethod
     def presets(cls) -> dict[str, dict[str, Any]]:
@@ -234,7 +229,7 @@ class ACTConfig(PolicyConfig):
                 dim_feedforward=64,
                 latent_dim=8,
                 horizon=8,
-                backbone_width=8,
+                resnet_width=8,
                 image_hw=(32, 32),
                 map_hw=(32, 32),
                 spec_hw=(32, 32),
@@ -248,7 +243,7 @@ class ACTConfig(PolicyConfig):
                 dim_feedforward=512,
                 latent_dim=16,
                 horizon=20,
-                backbone_width=16,
+                resnet_width=16,
                 image_hw=(64, 64),
                 map_hw=(64, 64),
                 spec_hw=(64, 64),
@@ -260,7 +255,7 @@ class ACTConfig(PolicyConfig):
                 dim_feedforward=32,
                 latent_dim=4,
                 horizon=4,
-                backbone_width=4,
+                resnet_width=4,
                 image_hw=(16, 16),
                 map_hw=(16, 16),
                 spec_hw=(16, 16),
@@ -303,9 +298,9 @@ class ACT(nnx.Module):
         for k in cfg.obs_keys:
             if k == "state":
                 continue
-            norm = cfg.backbone_norm if k == "rgb" else cfg.acoustic_norm
+            norm = cfg.resnet_norm if k == "rgb" else cfg.acoustic_norm
             c_in = modality_channels(k, cfg.n_map_channels)
-            enc[k] = ResNet18(c_in, norm, rngs=rngs, dtype=dt, width=cfg.backbone_width)
+            enc[k] = ResNet18(c_in, norm, rngs=rngs, dtype=dt, width=cfg.resnet_width)
             proj[k] = ConvTokens(enc[k].out_channels, d, rngs=rngs, dtype=dt)
         self.encoders = nnx.Dict(enc)
         self.token_proj = nnx.Dict(proj)

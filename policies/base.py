@@ -1,5 +1,9 @@
-"""Shared policy machinery: input conditions, the config base class, normalization, optimizer
-presets and the executed-step wrappers (action queue, temporal ensembling).
+"""The policy contract: input conditions, the config base class and the functional use of NNX
+models.
+
+Normalization lives in :mod:`policies.normalize`, the optimizer presets in
+:mod:`policies.optimizer` and the executed-step wrappers in :mod:`policies.wrapper`; their
+public names are re-exported here, so ``policies.base`` is the one import of the contract.
 
 Contract every policy follows (stable; ACT, Diffusion, VQ-BeT and pi0 all implement it):
 
@@ -65,25 +69,52 @@ Model (an ``nnx.Module`` holding ``cfg``), used functionally
   and vmappable; each model's docstring says which layers it takes.
 
 Trainable parameters are ``nnx.Param``; frozen BatchNorm statistics/affines are
-:class:`Buffer` (never trained); running BatchNorm statistics are ``nnx.BatchStat``.
+:class:`Buffer` (never trained); running BatchNorm statistics are ``nnx.BatchStat``. Config
+field names and parameter paths are versioned (:data:`policies.compat.LAYOUT_VERSION`); a
+rename bumps the version and teaches :mod:`policies.compat` to read the previous one.
 
-Executed-step wrappers (pure, state in / state out, jittable, usable inside ``lax.scan``):
-:func:`queue_init` / :func:`queue_step` (predict a chunk every ``n_action_steps`` steps, keep
-the last ``n_obs_steps`` observations) and :func:`ensemble_init` / :func:`ensemble_step` (ACT's
-temporal ensembling, weights ``exp(-k i)`` with i = 0 the oldest prediction).
+Executed-step wrappers (:mod:`policies.wrapper`; pure, state in / state out, jittable, usable
+inside ``lax.scan``): :func:`queue_init` / :func:`queue_step` (predict a chunk every
+``n_action_steps`` steps, keep the last ``n_obs_steps`` observations) and
+:func:`ensemble_init` / :func:`ensemble_step` (ACT's temporal ensembling, weights ``exp(-k i)``
+with i = 0 the oldest prediction).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx, struct
+from flax import nnx
+
+from policies.layers import host_rng
+from policies.normalize import (
+    NORM_MODES,
+    FeatureStats,
+    NormStats,
+    compute_norm_stats,
+    normalize,
+    normalize_batch,
+    normalize_obs,
+    unnormalize,
+    unnormalize_actions,
+)
+from policies.optimizer import OPTIMIZER_PRESETS, OptimizerPreset
+from policies.wrapper import (
+    EnsembleState,
+    QueueState,
+    ensemble_init,
+    ensemble_step,
+    ensemble_update,
+    queue_init,
+    queue_step,
+)
+from s2a2_jax import vocab
+from s2a2_jax.vocab import check_choice, unknown
 
 # --------------------------------------------------------------------------------------------
 # Conditions
@@ -91,278 +122,27 @@ from flax import nnx, struct
 
 OBS_KEY_ORDER = ("rgb", "spatial_map", "spectrogram", "state")
 
-#: Paper Sec. 4.1: which observation keys each input condition feeds the policy.
+#: Paper Sec. 4.1: which observation keys each input condition feeds the policy (conditions in
+#: :data:`s2a2_jax.vocab.CONDITIONS` order).
 CONDITIONS: dict[str, tuple[str, ...]] = {
     "baseline": ("rgb", "state"),
     "s2a2": ("rgb", "spatial_map", "spectrogram", "state"),
     "wo_spec": ("rgb", "spatial_map", "state"),
     "wo_spat": ("rgb", "spectrogram", "state"),
 }
+if tuple(CONDITIONS) != vocab.CONDITIONS:  # one list of conditions: the vocabulary's
+    raise ImportError(f"policies.base.CONDITIONS {list(CONDITIONS)} != {vocab.CONDITIONS}")
 
-NORM_MODES = ("mean_std", "min_max", "identity")
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-_EPS = 1e-8
-
-
-def _host_rng(key):
-    """A numpy Generator seeded from a concrete key's bits, or None while tracing."""
-    try:
-        return np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().tolist())
-    except jax.errors.TracerArrayConversionError:
-        return None
-
-
-def unknown(kind: str, value: Any, valid) -> ValueError:
-    """A ValueError naming the bad value, the valid choices and the closest match."""
-    valid = list(valid)
-    close = difflib.get_close_matches(str(value), [str(v) for v in valid], n=1)
-    hint = f"; did you mean {close[0]!r}?" if close else ""
-    return ValueError(f"unknown {kind} {value!r}; valid: {valid}{hint}")
 
 
 def check_condition(condition: str) -> tuple[str, ...]:
     """Returns the obs keys of ``condition``; raises ValueError for an unknown one."""
-    if condition not in CONDITIONS:
-        raise unknown("condition", condition, CONDITIONS)
-    return CONDITIONS[condition]
+    return CONDITIONS[check_choice("condition", condition, CONDITIONS)]
 
 
 class Buffer(nnx.Variable):
     """Non-trainable model state that never changes (frozen BatchNorm scale/shift/statistics)."""
-
-
-# --------------------------------------------------------------------------------------------
-# Optimizer presets (paper Table "Training hyperparameters")
-# --------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class OptimizerPreset:
-    """Optimizer settings as data; the trainer turns them into an optax transformation."""
-
-    name: str = "adamw"
-    """``"adam"`` or ``"adamw"``."""
-    lr: float = 1e-4
-    """Peak learning rate."""
-    weight_decay: float = 0.0
-    """Weight decay (decoupled for AdamW, L2-free decoupled too for Adam as in torch.optim.Adam
-    with weight_decay: the trainer decides; the paper's values are tiny for Adam)."""
-    betas: tuple[float, float] = (0.9, 0.999)
-    """Adam betas."""
-    eps: float = 1e-8
-    """Adam epsilon."""
-    schedule: str = "constant"
-    """``"constant"``, ``"cosine"`` (warm-up then cosine to 0 over train_steps), ``"warmup"``
-    (linear warm-up then constant) or ``"cosine_decay"`` (warm-up, cosine to final_lr over
-    decay_steps, then constant)."""
-    warmup_steps: int = 0
-    """Linear warm-up steps."""
-    decay_steps: int = 0
-    """Cosine decay steps (``cosine_decay`` only)."""
-    final_lr: float = 0.0
-    """Learning rate at the end of the decay (``cosine_decay`` only)."""
-    batch_size: int = 8
-    """Training batch size."""
-    train_steps: int = 100_000
-    """Number of optimizer steps (200k for the exploratory and L&I tasks)."""
-    grad_clip_norm: float = 10.0
-    """Global gradient-norm clip (LeRobot default 10; pi0 uses 1)."""
-    precision: str = "fp32"
-    """``"fp32"`` or ``"bf16_mixed"``."""
-
-    def __post_init__(self):
-        if self.name not in ("adam", "adamw"):
-            raise unknown("optimizer", self.name, ("adam", "adamw"))
-        schedules = ("constant", "cosine", "warmup", "cosine_decay")
-        if self.schedule not in schedules:
-            raise unknown("lr schedule", self.schedule, schedules)
-        if self.precision not in ("fp32", "bf16_mixed"):
-            raise unknown("precision", self.precision, ("fp32", "bf16_mixed"))
-
-
-#: The paper's table, one entry per policy (LeRobot values where the table is silent: betas,
-#: eps and gradient clipping).
-OPTIMIZER_PRESETS: dict[str, OptimizerPreset] = {
-    "act": OptimizerPreset(
-        name="adamw", lr=1e-5, weight_decay=1e-4, schedule="constant", batch_size=8
-    ),
-    "diffusion": OptimizerPreset(
-        name="adam",
-        lr=1e-4,
-        weight_decay=1e-6,
-        betas=(0.95, 0.999),
-        schedule="cosine",
-        warmup_steps=500,
-        batch_size=32,
-    ),
-    "vqbet": OptimizerPreset(
-        name="adam",
-        lr=1e-4,
-        weight_decay=1e-6,
-        betas=(0.95, 0.999),
-        schedule="warmup",
-        warmup_steps=500,
-        batch_size=32,
-    ),
-    "pi0": OptimizerPreset(
-        name="adamw",
-        lr=2.5e-5,
-        weight_decay=1e-2,
-        betas=(0.9, 0.95),
-        schedule="cosine_decay",
-        warmup_steps=1_000,
-        decay_steps=30_000,
-        final_lr=2.5e-6,
-        batch_size=4,
-        grad_clip_norm=1.0,
-        precision="bf16_mixed",
-    ),
-}
-
-
-# --------------------------------------------------------------------------------------------
-# Normalization
-# --------------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class FeatureStats:
-    """Statistics of one feature over its channel axis (shape () for the spectrogram).
-
-    Stored as tuples of floats so configs stay hashable and JSON-serializable.
-    """
-
-    mean: tuple[float, ...]
-    std: tuple[float, ...]
-    min: tuple[float, ...]
-    max: tuple[float, ...]
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(getattr(self, k), np.float32) for k in ("mean", "std", "min", "max")}
-
-
-@dataclasses.dataclass(frozen=True)
-class NormStats:
-    """Per-key statistics: ``(("state", FeatureStats), ...)``; keys are obs keys and "actions"."""
-
-    features: tuple[tuple[str, FeatureStats], ...]
-
-    def __getitem__(self, key: str) -> FeatureStats:
-        for k, v in self.features:
-            if k == key:
-                return v
-        raise KeyError(f"no normalization stats for {key!r}; have {[k for k, _ in self.features]}")
-
-    def __contains__(self, key: str) -> bool:
-        return any(k == key for k, _ in self.features)
-
-    def to_dict(self) -> dict[str, dict[str, list[float]]]:
-        return {
-            k: {f: list(getattr(v, f)) for f in ("mean", "std", "min", "max")}
-            for k, v in self.features
-        }
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Mapping[str, Any]]) -> NormStats:
-        feats = []
-        for k, v in d.items():
-            fs = {f: tuple(float(x) for x in np.ravel(v[f])) for f in ("mean", "std", "min", "max")}
-            feats.append((k, FeatureStats(**fs)))
-        return cls(tuple(feats))
-
-
-# Axis layout of each key: number of trailing channel axes kept in the stats.
-_CHANNEL_AXES = {"rgb": 1, "spatial_map": 1, "spectrogram": 0, "state": 1, "actions": 1}
-
-
-def compute_norm_stats(data: Mapping[str, Any], mask: Any = None) -> NormStats:
-    """Computes mean/std/min/max per channel from a dataset.
-
-    Args:
-        data: ``{key: array}`` for any of ``rgb (..., 3)``, ``spatial_map (..., N)``,
-            ``spectrogram (...)`` (one scalar stat), ``state (..., d_state)``,
-            ``actions (..., d_action)``; all leading axes are reduced.
-        mask: unused placeholder for padded data (reserved); pass None.
-
-    Returns:
-        NormStats for the given keys.
-    """
-    del mask
-    feats = []
-    for key, x in data.items():
-        if key not in _CHANNEL_AXES:
-            raise unknown("normalization key", key, _CHANNEL_AXES)
-        x = np.asarray(x, np.float64)
-        n_ch = _CHANNEL_AXES[key]
-        axes = tuple(range(x.ndim - n_ch))
-        fs = {
-            "mean": x.mean(axis=axes),
-            "std": x.std(axis=axes),
-            "min": x.min(axis=axes),
-            "max": x.max(axis=axes),
-        }
-        feats.append(
-            (key, FeatureStats(**{k: tuple(float(v) for v in np.ravel(a)) for k, a in fs.items()}))
-        )
-    return NormStats(tuple(feats))
-
-
-def _mode_for(cfg: PolicyConfig, key: str) -> str:
-    if key == "state":
-        return cfg.state_norm
-    if key == "actions":
-        return cfg.action_norm
-    return cfg.image_norm
-
-
-def _stats_arrays(cfg: PolicyConfig, key: str) -> dict[str, np.ndarray]:
-    if cfg.norm_stats is None or key not in cfg.norm_stats:
-        raise ValueError(
-            f"normalization of {key!r} is {_mode_for(cfg, key)!r} but the config has no stats "
-            f"for it: attach them with cfg.with_norm_stats(compute_norm_stats(data))"
-        )
-    return cfg.norm_stats[key].arrays()
-
-
-def normalize(cfg: PolicyConfig, key: str, x: jax.Array) -> jax.Array:
-    """Normalizes one feature: mean/std -> (x - mean) / std, min/max -> [-1, 1], identity."""
-    mode = _mode_for(cfg, key)
-    if mode == "identity":
-        return x
-    s = _stats_arrays(cfg, key)
-    if mode == "mean_std":
-        return (x - s["mean"]) / (s["std"] + _EPS)
-    return 2.0 * (x - s["min"]) / (s["max"] - s["min"] + _EPS) - 1.0
-
-
-def unnormalize(cfg: PolicyConfig, key: str, x: jax.Array) -> jax.Array:
-    """Inverse of :func:`normalize`."""
-    mode = _mode_for(cfg, key)
-    if mode == "identity":
-        return x
-    s = _stats_arrays(cfg, key)
-    if mode == "mean_std":
-        return x * (s["std"] + _EPS) + s["mean"]
-    return (x + 1.0) / 2.0 * (s["max"] - s["min"] + _EPS) + s["min"]
-
-
-def normalize_obs(cfg: PolicyConfig, obs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
-    """Normalizes the condition's observation keys (other keys are dropped)."""
-    return {k: normalize(cfg, k, obs[k]) for k in cfg.obs_keys}
-
-
-def normalize_batch(cfg: PolicyConfig, batch: Mapping[str, Any]) -> dict[str, Any]:
-    """Normalizes ``batch["obs"]`` and ``batch["actions"]``; ``action_is_pad`` passes through."""
-    cfg.validate_batch(batch)
-    out = dict(batch)
-    out["obs"] = normalize_obs(cfg, batch["obs"])
-    out["actions"] = normalize(cfg, "actions", batch["actions"])
-    return out
-
-
-def unnormalize_actions(cfg: PolicyConfig, actions: jax.Array) -> jax.Array:
-    """Maps normalized actions (..., d_action) back to robot units."""
-    return unnormalize(cfg, "actions", actions)
 
 
 # --------------------------------------------------------------------------------------------
@@ -418,10 +198,8 @@ class PolicyConfig:
     def __post_init__(self):
         check_condition(self.condition)
         for f in ("image_norm", "state_norm", "action_norm"):
-            if getattr(self, f) not in NORM_MODES:
-                raise unknown(f, getattr(self, f), NORM_MODES)
-        if self.dtype not in DTYPES:
-            raise unknown("dtype", self.dtype, DTYPES)
+            check_choice(f, getattr(self, f), NORM_MODES)
+        check_choice("dtype", self.dtype, DTYPES)
         for f in ("image_hw", "map_hw", "spec_hw"):
             hw = getattr(self, f)
             if len(hw) != 2 or min(hw) < 1:
@@ -454,8 +232,7 @@ class PolicyConfig:
     def from_preset(cls, preset: str = "paper", condition: str = "s2a2", **overrides):
         """Builds the config of a named preset with a condition and field overrides."""
         presets = cls.presets()
-        if preset not in presets:
-            raise unknown(f"preset for {cls.name}", preset, presets)
+        check_choice(f"preset for {cls.name}", preset, presets)
         check_condition(condition)
         fields = {f.name for f in dataclasses.fields(cls)}
         for k in overrides:
@@ -511,7 +288,7 @@ class PolicyConfig:
         jax.random while tracing.
         """
         shapes = self.obs_shapes(batch_size)
-        rng = _host_rng(key)
+        rng = host_rng(key)
         keys = jax.random.split(key, len(shapes)) if rng is None else [None] * len(shapes)
         obs = {}
         for k, (name, shape) in zip(keys, shapes.items(), strict=True):
@@ -528,7 +305,7 @@ class PolicyConfig:
         """A random training batch: obs, actions (B, horizon, d_action) in [-1, 1] and
         action_is_pad (B, horizon) with up to horizon/4 padded final steps."""
         k_obs, k_act, k_pad = jax.random.split(key, 3)
-        rng = _host_rng(k_act)
+        rng = host_rng(k_act)
         shape = (batch_size, self.horizon, self.d_action)
         if rng is None:
             actions = jnp.clip(jax.random.normal(k_act, shape), -1, 1)
@@ -636,122 +413,39 @@ def count_params(tree) -> int:
     return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(tree)))
 
 
-# --------------------------------------------------------------------------------------------
-# Executed-step wrappers
-# --------------------------------------------------------------------------------------------
-
-
-@struct.dataclass
-class QueueState:
-    """State of the action-queue wrapper.
-
-    Attributes:
-        obs_hist: ``{key: (B, T_obs, ...)}`` the last T_obs observations (oldest first).
-        actions: (B, n_action_steps, d_action) the queued chunk.
-        idx: int32 scalar, index of the next queued action; ``n_action_steps`` = empty.
-    """
-
-    obs_hist: dict
-    actions: jax.Array
-    idx: jax.Array
-
-
-def queue_init(cfg: PolicyConfig, obs: Mapping[str, jax.Array]) -> QueueState:
-    """Starts an episode from the first single-step observation ``{key: (B, ...)}``; the history
-    is filled with copies of it (as LeRobot does)."""
-    hist = {k: jnp.repeat(obs[k][:, None], cfg.n_obs_steps, axis=1) for k in cfg.obs_keys}
-    b = jax.tree.leaves(hist)[0].shape[0]
-    return QueueState(
-        obs_hist=hist,
-        actions=jnp.zeros((b, cfg.n_action_steps, cfg.d_action), jnp.float32),
-        idx=jnp.asarray(cfg.n_action_steps, jnp.int32),
-    )
-
-
-def _push_obs(cfg: PolicyConfig, hist: dict, obs: Mapping[str, jax.Array]) -> dict:
-    return {k: jnp.concatenate([hist[k][:, 1:], obs[k][:, None]], axis=1) for k in cfg.obs_keys}
-
-
-def queue_step(cfg, model, state: QueueState, obs, key):
-    """One executed step: push ``obs`` (single step, ``{key: (B, ...)}``), re-plan when the
-    queue is empty, pop one action.
-
-    Returns:
-        ``(new_state, action (B, d_action))`` (normalized units). The whole batch re-plans in
-        lockstep (``idx`` is shared), so call :func:`queue_init` for all envs at episode start.
-    """
-    hist = _push_obs(cfg, state.obs_hist, obs)
-
-    def replan(_):
-        chunk = model.sample_actions(hist, key)
-        return jax.lax.dynamic_slice_in_dim(chunk, cfg.exec_start, cfg.n_action_steps, axis=1)
-
-    empty = state.idx >= cfg.n_action_steps
-    actions = jax.lax.cond(empty, replan, lambda _: state.actions, None)
-    idx = jnp.where(empty, 0, state.idx)
-    action = jax.lax.dynamic_index_in_dim(actions, idx, axis=1, keepdims=False)
-    return QueueState(obs_hist=hist, actions=actions, idx=idx + 1), action
-
-
-@struct.dataclass
-class EnsembleState:
-    """State of ACT's temporal ensembler (online form of LeRobot's ACTTemporalEnsembler).
-
-    Attributes:
-        obs_hist: ``{key: (B, T_obs, ...)}`` last observations.
-        sum_wa: (B, horizon, d_action) sum over earlier chunks of w * a for each future offset.
-        sum_w: (horizon,) sum of weights for each future offset.
-        count: (horizon,) int32 number of predictions so far for each future offset.
-    """
-
-    obs_hist: dict
-    sum_wa: jax.Array
-    sum_w: jax.Array
-    count: jax.Array
-
-
-def ensemble_init(cfg: PolicyConfig, obs: Mapping[str, jax.Array]) -> EnsembleState:
-    """Starts an episode from the first single-step observation ``{key: (B, ...)}``."""
-    hist = {k: jnp.repeat(obs[k][:, None], cfg.n_obs_steps, axis=1) for k in cfg.obs_keys}
-    b = jax.tree.leaves(hist)[0].shape[0]
-    return EnsembleState(
-        obs_hist=hist,
-        sum_wa=jnp.zeros((b, cfg.horizon, cfg.d_action), jnp.float32),
-        sum_w=jnp.zeros((cfg.horizon,), jnp.float32),
-        count=jnp.zeros((cfg.horizon,), jnp.int32),
-    )
-
-
-def ensemble_update(state: EnsembleState, chunk: jax.Array, coeff: float):
-    """Adds a new chunk (B, horizon, d) predicted now and pops the action for now.
-
-    The action executed at time t is ``sum_i w_i a_i / sum_i w_i`` over every chunk that
-    predicted time t, with ``w_i = exp(-coeff * i)`` and i = 0 the oldest such chunk.
-
-    Returns:
-        ``(state shifted by one step, action (B, d))``.
-    """
-    w = jnp.exp(-coeff * state.count.astype(jnp.float32))  # (H,)
-    sum_wa = state.sum_wa + w[None, :, None] * chunk.astype(jnp.float32)
-    sum_w = state.sum_w + w
-    action = sum_wa[:, 0] / sum_w[0]
-    count = state.count + 1
-    shift = lambda x: jnp.concatenate([x[:, 1:], jnp.zeros_like(x[:, :1])], axis=1)
-    new = state.replace(
-        sum_wa=shift(sum_wa),
-        sum_w=jnp.concatenate([sum_w[1:], jnp.zeros((1,), sum_w.dtype)]),
-        count=jnp.concatenate([count[1:], jnp.zeros((1,), count.dtype)]),
-    )
-    return new, action
-
-
-def ensemble_step(cfg, model, state: EnsembleState, obs, key, coeff: float = 0.01):
-    """One executed step with temporal ensembling: predict a chunk every step and average.
-
-    Returns:
-        ``(new_state, action (B, d_action))`` (normalized units).
-    """
-    hist = _push_obs(cfg, state.obs_hist, obs)
-    chunk = model.sample_actions(hist, key)
-    state = state.replace(obs_hist=hist)
-    return ensemble_update(state, chunk, coeff)
+__all__ = [
+    # the contract
+    "OBS_KEY_ORDER",
+    "CONDITIONS",
+    "DTYPES",
+    "check_condition",
+    "Buffer",
+    "PolicyConfig",
+    "split",
+    "loss_fn",
+    "sample_fn",
+    "latents_fn",
+    "mean_tokens",
+    "count_params",
+    # policies.normalize
+    "NORM_MODES",
+    "FeatureStats",
+    "NormStats",
+    "compute_norm_stats",
+    "normalize",
+    "unnormalize",
+    "normalize_obs",
+    "normalize_batch",
+    "unnormalize_actions",
+    # policies.optimizer
+    "OptimizerPreset",
+    "OPTIMIZER_PRESETS",
+    # policies.wrapper
+    "QueueState",
+    "queue_init",
+    "queue_step",
+    "EnsembleState",
+    "ensemble_init",
+    "ensemble_update",
+    "ensemble_step",
+]

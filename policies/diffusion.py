@@ -3,10 +3,11 @@
 Architecture (paper Appendix "Diffusion Policy"; LeRobot's Diffusion where the paper is silent):
 
 * Each visual modality (RGB, shared by the cameras; spatial map; spectrogram) is resized to
-  ``resize_hw`` (84 x 84) and encoded by its own ResNet-18 (GroupNorm, from scratch) followed by
-  a spatial softmax with ``n_keypoints`` (32) keypoints, flattened to 64 values and passed
-  through Linear(64, 64) + ReLU. The features of all modalities and the state are concatenated per
-  observation step and flattened over the ``n_obs_steps`` (2) steps: the global conditioning.
+  ``resize_hw`` (84 x 84) and encoded by its own :class:`policies.encoders.KeypointEncoder`:
+  ResNet-18 (GroupNorm, from scratch), a spatial softmax with ``n_keypoints`` (32) keypoints,
+  flattened to 64 values and passed through Linear(64, 64) + ReLU. The features of all
+  modalities and the state are concatenated per observation step and flattened over the
+  ``n_obs_steps`` (2) steps: the global conditioning.
 * Noise model: a FiLM-conditioned 1-D U-Net with ``down_dims`` (512, 1024, 2048), kernel 5,
   8 groups, Mish, a 128-d sinusoidal step embedding; FiLM scale and bias from
   [step embedding, global conditioning].
@@ -29,19 +30,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from policies.base import OPTIMIZER_PRESETS, OptimizerPreset, PolicyConfig, unknown
-from policies.encoders import (
-    GroupNorm,
-    Linear,
-    ResNet18,
-    SpatialSoftmax,
-    as_images,
-    init_uniform,
-    modality_channels,
-)
+from policies.base import OPTIMIZER_PRESETS, OptimizerPreset, PolicyConfig
+from policies.encoders import NORMS, GroupNorm, KeypointEncoder, as_images, modality_channels
+from policies.layers import Linear, init_uniform
+from s2a2_jax.vocab import check_choice, unknown
 
 BETA_SCHEDULES = ("squaredcos_cap_v2", "linear")
 SAMPLERS = ("ddpm", "ddim")
+PREDICTIONS = ("epsilon", "sample")
 
 # --------------------------------------------------------------------------------------------
 # Noise schedule and samplers (pure functions)
@@ -343,9 +339,9 @@ class DiffusionConfig(PolicyConfig):
     """Action normalization (min/max -> [-1, 1], matching the [-1, 1] sample clip)."""
     resize_hw: tuple[int, int] | None = (84, 84)
     """Resize every visual input to this (H, W) before its encoder (None: no resize)."""
-    backbone_width: int = 64
-    """ResNet-18 stem width (64 = torchvision)."""
-    backbone_norm: str = "group"
+    resnet_width: int = 64
+    """ResNet-18 stem width (64 = torchvision; stages are w, 2w, 4w, 8w)."""
+    resnet_norm: str = "group"
     """ResNet-18 norm: group (LeRobot, from scratch), bn (trainable) or frozen_bn."""
     n_keypoints: int = 32
     """Spatial-softmax keypoints per modality."""
@@ -377,12 +373,10 @@ class DiffusionConfig(PolicyConfig):
     def __post_init__(self):
         object.__setattr__(self, "exec_start", self.n_obs_steps - 1)
         super().__post_init__()
-        if self.beta_schedule not in BETA_SCHEDULES:
-            raise unknown("beta schedule", self.beta_schedule, BETA_SCHEDULES)
-        if self.prediction_type not in ("epsilon", "sample"):
-            raise unknown("prediction_type", self.prediction_type, ("epsilon", "sample"))
-        if self.sampler not in SAMPLERS:
-            raise unknown("sampler", self.sampler, SAMPLERS)
+        check_choice("beta schedule", self.beta_schedule, BETA_SCHEDULES)
+        check_choice("prediction_type", self.prediction_type, PREDICTIONS)
+        check_choice("sampler", self.sampler, SAMPLERS)
+        check_choice("resnet_norm", self.resnet_norm, NORMS)
         n_inf = self.num_inference_steps
         if n_inf is not None and self.sampler == "ddpm" and n_inf != self.num_train_timesteps:
             raise ValueError(
@@ -404,7 +398,7 @@ class DiffusionConfig(PolicyConfig):
                 map_hw=(64, 64),
                 spec_hw=(64, 64),
                 resize_hw=None,
-                backbone_width=8,
+                resnet_width=8,
                 n_keypoints=8,
                 down_dims=(32, 64),
                 step_embed_dim=16,
@@ -419,7 +413,7 @@ class DiffusionConfig(PolicyConfig):
                 map_hw=(96, 96),
                 spec_hw=(96, 96),
                 resize_hw=(84, 84),
-                backbone_width=16,
+                resnet_width=16,
                 n_keypoints=16,
                 down_dims=(64, 128, 256),
                 step_embed_dim=64,
@@ -430,7 +424,7 @@ class DiffusionConfig(PolicyConfig):
                 map_hw=(64, 64),
                 spec_hw=(64, 64),
                 resize_hw=None,
-                backbone_width=4,
+                resnet_width=4,
                 n_keypoints=4,
                 down_dims=(16, 32),
                 step_embed_dim=8,
@@ -457,25 +451,6 @@ class DiffusionConfig(PolicyConfig):
 # --------------------------------------------------------------------------------------------
 
 
-class KeypointEncoder(nnx.Module):
-    """ResNet-18 -> spatial softmax -> Linear(2K, 2K) -> ReLU: (N, H, W, C) -> (N, 2K)."""
-
-    def __init__(self, c_in, cfg: DiffusionConfig, *, rngs):
-        dt = cfg.compute_dtype
-        self.backbone = ResNet18(
-            c_in, cfg.backbone_norm, rngs=rngs, dtype=dt, width=cfg.backbone_width
-        )
-        self.kp = SpatialSoftmax(self.backbone.out_channels, cfg.n_keypoints, rngs=rngs, dtype=dt)
-        self.out = Linear(2 * cfg.n_keypoints, 2 * cfg.n_keypoints, rngs=rngs, dtype=dt)
-        self.resize_hw = cfg.resize_hw
-
-    def __call__(self, x, train=False):
-        if self.resize_hw is not None and tuple(x.shape[1:3]) != tuple(self.resize_hw):
-            x = jax.image.resize(x, (x.shape[0], *self.resize_hw, x.shape[3]), "bilinear")
-        kp = self.kp(self.backbone(x, train))
-        return jax.nn.relu(self.out(kp.reshape(kp.shape[0], -1)))
-
-
 class DiffusionPolicy(nnx.Module):
     """Diffusion Policy model; inputs are normalized (policies.base)."""
 
@@ -486,7 +461,15 @@ class DiffusionPolicy(nnx.Module):
         for k in cfg.obs_keys:
             if k == "state":
                 continue
-            enc[k] = KeypointEncoder(modality_channels(k, cfg.n_map_channels), cfg, rngs=rngs)
+            enc[k] = KeypointEncoder(
+                modality_channels(k, cfg.n_map_channels),
+                norm=cfg.resnet_norm,
+                width=cfg.resnet_width,
+                n_keypoints=cfg.n_keypoints,
+                resize_hw=cfg.resize_hw,
+                dtype=cfg.compute_dtype,
+                rngs=rngs,
+            )
             feat += 2 * cfg.n_keypoints * (cfg.n_cams if k == "rgb" else 1)
         self.encoders = nnx.Dict(enc)
         self.global_cond_dim = feat * cfg.n_obs_steps

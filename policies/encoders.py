@@ -1,6 +1,6 @@
 """Per-modality encoders: ResNet-18 (any input channels, feature-map output), spatial softmax
-keypoints, 1x1-convolution tokens with 2-D sinusoidal positions, and a torchvision-format weight
-loader.
+keypoints, the keypoint encoder built from them (Diffusion Policy, VQ-BeT), 1x1-convolution
+tokens with 2-D sinusoidal positions, and a torchvision-format weight loader.
 
 All images are NHWC float arrays. Layers compute in a configurable ``dtype`` with float32
 parameters. Norm types (``norm=``):
@@ -25,31 +25,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from policies.base import Buffer, _host_rng, unknown
+from policies.base import Buffer
+from policies.layers import Linear, init_normal
+from s2a2_jax.vocab import check_choice, unknown
 
 NORMS = ("frozen_bn", "bn", "group")
 _BN_EPS = 1e-5
-
-
-def init_normal(key, shape, std=1.0) -> jax.Array:
-    """N(0, std^2) float32 parameters drawn from ``key``.
-
-    Parameters are drawn on the host (numpy, seeded from the key's bits) when the key is
-    concrete: eager JAX initialisation of a ResNet-18 dispatches hundreds of small programs and
-    takes tens of seconds on CPU. Same key, same parameters.
-    """
-    rng = _host_rng(key)
-    if rng is None:
-        return jax.random.normal(key, shape, jnp.float32) * std
-    return jnp.asarray(rng.standard_normal(shape, np.float32) * np.float32(std))
-
-
-def init_uniform(key, shape, lo, hi) -> jax.Array:
-    """U(lo, hi) float32 parameters drawn from ``key`` (host-side like :func:`init_normal`)."""
-    rng = _host_rng(key)
-    if rng is None:
-        return jax.random.uniform(key, shape, jnp.float32, lo, hi)
-    return jnp.asarray(rng.uniform(lo, hi, shape).astype(np.float32))
 
 
 def _kaiming_fan_out(key, shape):
@@ -227,8 +208,7 @@ class ResNet18(nnx.Module):
     def __init__(
         self, in_channels=3, norm="frozen_bn", *, rngs: nnx.Rngs, dtype=jnp.float32, width=64
     ):
-        if norm not in NORMS:
-            raise unknown("norm", norm, NORMS)
+        check_choice("norm", norm, NORMS)
         if in_channels < 1:
             raise ValueError(f"in_channels must be >= 1, got {in_channels}")
         self.in_channels = in_channels
@@ -347,24 +327,6 @@ def load_torchvision_resnet18(
 # --------------------------------------------------------------------------------------------
 
 
-class Linear(nnx.Module):
-    """Dense layer computing in ``dtype`` (torch-style uniform init)."""
-
-    def __init__(self, d_in, d_out, *, rngs, bias=True, dtype=jnp.float32):
-        bound = 1.0 / math.sqrt(d_in)
-        self.kernel = nnx.Param(init_uniform(rngs.params(), (d_in, d_out), -bound, bound))
-        self.bias = (
-            nnx.Param(init_uniform(rngs.params(), (d_out,), -bound, bound)) if bias else None
-        )
-        self.dtype = dtype
-
-    def __call__(self, x):
-        y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
-        if self.bias is not None:
-            y = y + self.bias[...].astype(self.dtype)
-        return y
-
-
 class SpatialSoftmax(nnx.Module):
     """Keypoints from a feature map (Levine et al.; LeRobot's Diffusion/VQ-BeT head).
 
@@ -433,12 +395,48 @@ class ConvTokens(nnx.Module):
         return tok, sinusoidal_2d(h, w, self.dim)
 
 
+class KeypointEncoder(nnx.Module):
+    """[Resize] -> ResNet-18 -> spatial softmax -> flatten -> Linear(2K, 2K) -> ReLU (LeRobot's
+    Diffusion Policy / VQ-BeT image encoder).
+
+    ``__call__(x (N, H, W, c_in), train) -> (N, 2 * n_keypoints)``. With ``resize_hw`` set,
+    inputs of another size are first resized bilinearly (``jax.image.resize``) to it.
+    """
+
+    def __init__(
+        self,
+        c_in: int,
+        *,
+        norm: str,
+        width: int,
+        n_keypoints: int,
+        resize_hw: tuple[int, int] | None = None,
+        dtype=jnp.float32,
+        rngs: nnx.Rngs,
+    ):
+        self.trunk = ResNet18(c_in, norm, rngs=rngs, dtype=dtype, width=width)
+        self.keypoints = SpatialSoftmax(
+            self.trunk.out_channels, n_keypoints, rngs=rngs, dtype=dtype
+        )
+        self.out = Linear(2 * n_keypoints, 2 * n_keypoints, rngs=rngs, dtype=dtype)
+        self.resize_hw = None if resize_hw is None else tuple(resize_hw)
+
+    def __call__(self, x, train: bool = False):
+        if self.resize_hw is not None and tuple(x.shape[1:3]) != self.resize_hw:
+            x = jax.image.resize(x, (x.shape[0], *self.resize_hw, x.shape[3]), "bilinear")
+        kp = self.keypoints(self.trunk(x, train))
+        return jax.nn.relu(self.out(kp.reshape(kp.shape[0], -1)))
+
+
 # --------------------------------------------------------------------------------------------
 # Observation -> encoder inputs
 # --------------------------------------------------------------------------------------------
 
 
-#: Input channels of each visual modality's encoder.
+#: Observation keys that are images (each gets an image encoder).
+VISUAL_KEYS = ("rgb", "spatial_map", "spectrogram")
+
+
 def modality_channels(key: str, n_map_channels: int = 4) -> int:
     """Encoder input channels for a visual obs key."""
     return {"rgb": 3, "spatial_map": n_map_channels, "spectrogram": 1}[key]
@@ -460,7 +458,4 @@ def as_images(key: str, x: jax.Array) -> jax.Array:
         return x[:, :, None]
     if key == "spectrogram":
         return x[:, :, None, :, :, None]
-    raise unknown("visual obs key", key, ("rgb", "spatial_map", "spectrogram"))
-
-
-VISUAL_KEYS = ("rgb", "spatial_map", "spectrogram")
+    raise unknown("visual obs key", key, VISUAL_KEYS)

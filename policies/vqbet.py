@@ -2,9 +2,10 @@
 
 Architecture (paper Appendix "VQ-BeT", LeRobot's ``modeling_vqbet.py`` defaults):
 
-* Encoders: per visual modality a ResNet-18 (GroupNorm, random init) + spatial softmax with 32
-  keypoints + ReLU-linear, as in Diffusion Policy; RGB is resized to ``encoder_hw`` (84 x 84)
-  first, one encoder is shared by the cameras. Each camera / acoustic modality and the state give
+* Encoders: per visual modality a :class:`policies.encoders.KeypointEncoder` (ResNet-18 with
+  GroupNorm, random init; spatial softmax with 32 keypoints; ReLU-linear), as in Diffusion
+  Policy; RGB is resized to ``encoder_hw`` (84 x 84) first, one encoder is shared by the
+  cameras. Each camera / acoustic modality and the state give
   one token per observation step.
 * Policy: a decoder-only GPT (8 layers, 512 wide, 8 heads, causal mask, dropout 0.1, learned
   positions) over ``n_obs_steps`` x (per-step tokens) followed by ``n_query_tokens`` = 3 learned
@@ -12,8 +13,8 @@ Architecture (paper Appendix "VQ-BeT", LeRobot's ``modeling_vqbet.py`` defaults)
   ``[5 j, 5 j + 5)`` of the 15-step horizon): logits of both residual-VQ levels (16 codes each)
   and, for every (level, code), a continuous offset of the whole chunk; the chunk is
   ``decode(codes) + sum_levels offset[level, code_level]``.
-* Residual VQ-VAE (:class:`ResidualVQVAE`): MLP encoder of a flattened 5-step chunk, 2-level
-  residual quantization with 16 codes per level, MLP decoder.
+* Residual VQ-VAE (:class:`policies.rvq.ResidualVQVAE`): MLP encoder of a flattened 5-step
+  chunk, 2-level residual quantization with 16 codes per level, MLP decoder.
 
 Training runs in two explicit phases, ``cfg.phases = (("vqvae", 20_000), ("policy", N))``;
 the trainer runs them in order and resumes inside the right one from its step counter:
@@ -53,6 +54,9 @@ import jax.numpy as jnp
 from flax import nnx
 
 from policies import base, encoders
+from policies.layers import MLP, dropout
+from policies.rvq import ResidualVQVAE
+from s2a2_jax.vocab import check_choice, unknown
 
 f32 = jnp.float32
 
@@ -76,141 +80,6 @@ def focal_loss(logits: jax.Array, labels: jax.Array, gamma: float = 2.0) -> jax.
     logp = jnp.take_along_axis(logp_all, labels[..., None].astype(jnp.int32), axis=-1)[..., 0]
     p = jnp.exp(logp)
     return -((1.0 - p) ** gamma) * logp
-
-
-def _dropout(x, rate: float, key):
-    """Inverted dropout; identity when ``key`` is None or ``rate`` is 0."""
-    if key is None or rate <= 0.0:
-        return x
-    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
-    return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
-
-
-class MLP(nnx.Module):
-    """Linear layers with ReLU between them (none after the last)."""
-
-    def __init__(self, sizes: tuple[int, ...], *, dtype=f32, rngs: nnx.Rngs):
-        self.layers = nnx.List(
-            [
-                nnx.Linear(a, b, dtype=dtype, rngs=rngs)
-                for a, b in zip(sizes[:-1], sizes[1:], strict=True)
-            ]
-        )
-
-    def __call__(self, x):
-        for i, layer in enumerate(self.layers):
-            x = layer(x)
-            if i < len(self.layers) - 1:
-                x = jax.nn.relu(x)
-        return x
-
-
-# --------------------------------------------------------------------------------------------
-# Residual VQ-VAE
-# --------------------------------------------------------------------------------------------
-
-
-def residual_quantize(z: jax.Array, codebooks: jax.Array):
-    """Residual vector quantization by nearest neighbours, level by level.
-
-    Args:
-        z: (N, D) vectors.
-        codebooks: (n_levels, n_codes, D).
-
-    Returns:
-        ``(codes (N, n_levels) int32, quantized (N, D) = sum of the chosen codes, losses)`` with
-        ``losses`` = {"codebook": sum_l mean((sg[r_l] - e_l)^2), "commit": sum_l mean((r_l -
-        sg[e_l])^2), "revive": sum_l mean_k min_n |sg[r_l,n] - c_l,k|^2} where r_l is the
-        residual entering level l, e_l its chosen code and c_l,k every code of level l. The
-        "revive" term pulls every code, used or not, towards its nearest residual in the batch:
-        a pure-loss replacement for the dead-code restarts of LeRobot's EMA codebooks.
-    """
-    residual = z
-    quantized = jnp.zeros_like(z)
-    codes = []
-    losses = {"codebook": 0.0, "commit": 0.0, "revive": 0.0}
-    for level in range(codebooks.shape[0]):
-        cb = codebooks[level]
-        r_sg = jax.lax.stop_gradient(residual)
-        d2 = jnp.sum(r_sg**2, -1, keepdims=True) - 2.0 * r_sg @ cb.T + jnp.sum(cb**2, -1)[None]
-        idx = jnp.argmin(jax.lax.stop_gradient(d2), axis=-1)
-        e = cb[idx]
-        losses["codebook"] = losses["codebook"] + jnp.mean((r_sg - e) ** 2)
-        losses["commit"] = losses["commit"] + jnp.mean((residual - jax.lax.stop_gradient(e)) ** 2)
-        losses["revive"] = losses["revive"] + jnp.mean(jnp.min(d2, axis=0)) / z.shape[-1]
-        quantized = quantized + e
-        residual = residual - jax.lax.stop_gradient(e)
-        codes.append(idx.astype(jnp.int32))
-    return jnp.stack(codes, axis=-1), quantized, losses
-
-
-class ResidualVQVAE(nnx.Module):
-    """MLP encoder -> residual VQ (``n_levels`` codebooks of ``n_codes``) -> MLP decoder.
-
-    Operates on flattened action chunks (N, chunk * d_action).
-    """
-
-    def __init__(
-        self,
-        chunk: int,
-        d_action: int,
-        hidden: int,
-        embed_dim: int,
-        n_levels: int,
-        n_codes: int,
-        *,
-        rngs: nnx.Rngs,
-    ):
-        d_in = chunk * d_action
-        self.chunk, self.d_action = chunk, d_action
-        self.encoder = MLP((d_in, hidden, hidden, embed_dim), rngs=rngs)
-        self.decoder = MLP((embed_dim, hidden, hidden, d_in), rngs=rngs)
-        self.codebooks = nnx.Param(
-            jax.random.uniform(rngs.params(), (n_levels, n_codes, embed_dim), f32, -1.0, 1.0)
-            / math.sqrt(embed_dim)
-        )
-
-    def encode(self, chunks: jax.Array):
-        """(N, chunk, d) -> (codes (N, n_levels), z (N, D), quantized (N, D), losses)."""
-        z = self.encoder(chunks.reshape(chunks.shape[0], -1))
-        codes, zq, losses = residual_quantize(z, self.codebooks[...])
-        return codes, z, zq, losses
-
-    def codes_to_latent(self, codes: jax.Array) -> jax.Array:
-        """(..., n_levels) int -> (..., D) sum of the chosen code vectors."""
-        cb = self.codebooks[...]
-        return sum(cb[level][codes[..., level]] for level in range(cb.shape[0]))
-
-    def decode(self, latent: jax.Array) -> jax.Array:
-        """(..., D) -> (..., chunk, d_action)."""
-        out = self.decoder(latent)
-        return out.reshape(*latent.shape[:-1], self.chunk, self.d_action)
-
-    def loss(
-        self, chunks: jax.Array, weights: jax.Array, commit_weight: float, revive_weight: float
-    ):
-        """Phase-1 loss on (N, chunk, d) chunks with per-step weights (N, chunk).
-
-        Returns:
-            ``(loss, metrics)``: masked L1 reconstruction (straight-through estimator) + codebook
-            loss + ``commit_weight`` x commitment loss + ``revive_weight`` x revive loss (see
-            :func:`residual_quantize`).
-        """
-        codes, z, zq, vq = self.encode(chunks)
-        z_st = z + jax.lax.stop_gradient(zq - z)
-        recon = self.decode(z_st)
-        w = weights[..., None].astype(f32)
-        l1 = jnp.sum(jnp.abs(recon - chunks) * w) / (jnp.sum(w) * chunks.shape[-1] + 1e-8)
-        loss = l1 + vq["codebook"] + commit_weight * vq["commit"] + revive_weight * vq["revive"]
-        n_codes = self.codebooks.shape[1]
-        used = jax.nn.one_hot(codes, n_codes).max(axis=0)  # (n_levels, n_codes)
-        return loss, {
-            "vqvae_recon_l1": l1,
-            "vqvae_codebook": vq["codebook"],
-            "vqvae_commit": vq["commit"],
-            "vqvae_revive": vq["revive"],
-            "vqvae_codes_used": jnp.mean(jnp.sum(used, axis=-1)),
-        }
 
 
 # --------------------------------------------------------------------------------------------
@@ -242,11 +111,11 @@ class GPTBlock(nnx.Module):
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k) / math.sqrt(w // self.n_heads)
         causal = jnp.tril(jnp.ones((n, n), bool))
         logits = jnp.where(causal, logits.astype(f32), jnp.finfo(f32).min)
-        probs = _dropout(jax.nn.softmax(logits, axis=-1), self.dropout, keys[0])
+        probs = dropout(jax.nn.softmax(logits, axis=-1), self.dropout, keys[0])
         att = jnp.einsum("bhqk,bkhd->bqhd", probs.astype(v.dtype), v).reshape(b, n, w)
-        x = x + _dropout(self.proj(att), self.dropout, keys[1])
+        x = x + dropout(self.proj(att), self.dropout, keys[1])
         h = self.fc_out(jax.nn.gelu(self.fc(self.ln2(x)), approximate=False))
-        return x + _dropout(h, self.dropout, keys[2])
+        return x + dropout(h, self.dropout, keys[2])
 
 
 class GPT(nnx.Module):
@@ -286,7 +155,7 @@ class GPT(nnx.Module):
         keys = [None] * (len(self.blocks) + 1)
         if key is not None:
             keys = list(jax.random.split(key, len(self.blocks) + 1))
-        x = _dropout(self.embed(tokens) + self.pos[...][:n], self.dropout, keys[0])
+        x = dropout(self.embed(tokens) + self.pos[...][:n], self.dropout, keys[0])
         middle = None
         for i, blk in enumerate(self.blocks):
             x = blk(x, keys[i + 1])
@@ -387,8 +256,7 @@ class VQBeTConfig(base.PolicyConfig):
                 f"phases must be (('vqvae', steps), ('policy', steps)) with steps >= 0, got "
                 f"{self.phases}"
             )
-        if self.resnet_norm not in ("bn", "group", "frozen_bn"):
-            raise base.unknown("resnet_norm", self.resnet_norm, ("bn", "group", "frozen_bn"))
+        check_choice("resnet_norm", self.resnet_norm, encoders.NORMS)
         if self.gpt_width % self.gpt_heads:
             raise ValueError(f"gpt_width {self.gpt_width} not divisible by {self.gpt_heads} heads")
         if not 0.0 <= self.gpt_dropout < 1.0:
@@ -451,7 +319,7 @@ class VQBeTConfig(base.PolicyConfig):
     def optimizer_for(self, phase: str) -> base.OptimizerPreset:
         """Optimizer settings of a training phase."""
         if phase not in PHASES:
-            raise base.unknown("VQ-BeT phase", phase, PHASES)
+            raise unknown("VQ-BeT phase", phase, PHASES)
         return self.vqvae_optimizer if phase == "vqvae" else self.optimizer
 
     @property
@@ -472,21 +340,6 @@ class VQBeTConfig(base.PolicyConfig):
 # --------------------------------------------------------------------------------------------
 
 
-class KeypointEncoder(nnx.Module):
-    """ResNet-18 -> spatial softmax -> flatten -> linear -> ReLU (LeRobot's rgb encoder)."""
-
-    def __init__(self, c_in: int, cfg: VQBeTConfig, *, rngs: nnx.Rngs):
-        self.trunk = encoders.ResNet18(c_in, cfg.resnet_norm, rngs=rngs, width=cfg.resnet_width)
-        self.keypoints = encoders.SpatialSoftmax(
-            self.trunk.out_channels, cfg.n_keypoints, rngs=rngs
-        )
-        self.out = encoders.Linear(2 * cfg.n_keypoints, 2 * cfg.n_keypoints, rngs=rngs)
-
-    def __call__(self, x, train: bool):
-        kp = self.keypoints(self.trunk(x, train))
-        return jax.nn.relu(self.out(kp.reshape(kp.shape[0], -1)))
-
-
 class VQBeT(nnx.Module):
     """VQ-BeT model (see the module docstring for the loss phases)."""
 
@@ -499,7 +352,15 @@ class VQBeT(nnx.Module):
             if k == "state":
                 continue
             c_in = encoders.modality_channels(k, cfg.n_map_channels)
-            enc[k] = KeypointEncoder(c_in, cfg, rngs=rngs)
+            # VQ-BeT resizes the camera images only.
+            enc[k] = encoders.KeypointEncoder(
+                c_in,
+                norm=cfg.resnet_norm,
+                width=cfg.resnet_width,
+                n_keypoints=cfg.n_keypoints,
+                resize_hw=cfg.encoder_hw if k == "rgb" else None,
+                rngs=rngs,
+            )
             proj[k] = nnx.Linear(2 * cfg.n_keypoints, w, rngs=rngs)
         self.encoders = nnx.Dict(enc)
         self.feature_proj = nnx.Dict(proj)
@@ -530,7 +391,7 @@ class VQBeT(nnx.Module):
     def trainable(self, phase: str):
         """``nnx`` filter of the parameters a phase trains (use it to mask the optimizer)."""
         if phase not in PHASES:
-            raise base.unknown("VQ-BeT phase", phase, PHASES)
+            raise unknown("VQ-BeT phase", phase, PHASES)
         in_vq = nnx.PathContains("vqvae")
         if phase == "vqvae":
             return nnx.All(nnx.Param, in_vq)
@@ -550,14 +411,6 @@ class VQBeT(nnx.Module):
                 continue
             imgs = encoders.as_images(k, x)  # (B, T, V, H, W, C)
             b, t, v = imgs.shape[:3]
-            if (
-                k == "rgb"
-                and cfg.encoder_hw is not None
-                and tuple(cfg.encoder_hw) != imgs.shape[3:5]
-            ):
-                imgs = jax.image.resize(
-                    imgs, (b, t, v, *cfg.encoder_hw, imgs.shape[-1]), "bilinear"
-                )
             feats = self.encoders[k](imgs.reshape(b * t * v, *imgs.shape[3:]), train)
             per_step.append(self.feature_proj[k](feats).reshape(b, t, v, -1))
         tok = jnp.concatenate(per_step, axis=2)  # (B, T, tokens_per_step, W)
@@ -651,7 +504,7 @@ class VQBeT(nnx.Module):
             return self.vqvae_loss(batch, key)
         if phase == "policy":
             return self.policy_loss(batch, key)
-        raise base.unknown("VQ-BeT phase", phase, PHASES)
+        raise unknown("VQ-BeT phase", phase, PHASES)
 
     # ---- inference ------------------------------------------------------------------------
 

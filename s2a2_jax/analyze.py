@@ -13,11 +13,12 @@ layers) and one ``<run>/tsne_<label>.png`` per label; the points, labels and emb
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+
+from s2a2_jax import vocab
 
 
 def collect_latents(result, max_points: int = 4000, seed: int = 0) -> dict[str, np.ndarray]:
@@ -123,8 +124,7 @@ def plot(
     import matplotlib.pyplot as plt
 
     for lab in labels:
-        if lab not in LABELS:
-            raise ValueError(f"unknown label {lab!r}; valid: {list(LABELS)}")
+        vocab.check_choice("label", lab, LABELS)
     fig, axes = plt.subplots(len(labels), 2, figsize=(9, 3.6 * len(labels)), squeeze=False)
     for r, lab in enumerate(labels):
         for c, layer in enumerate(LAYERS):
@@ -167,27 +167,31 @@ def analyze_result(result, out: Path, title: str, seed: int = 0, max_points: int
 
 
 def run(cfg) -> dict:
-    """The ``analyze`` stage: evaluate with latents, t-SNE, plot."""
+    """The ``analyze`` stage: evaluate seed 0 of a trained run with latents, t-SNE, plot.
+
+    Args:
+        cfg: the run's resolved config (``s2a2_jax.workspace.resolve_stage``).
+
+    Returns:
+        :func:`analyze_result`'s dict with ``seconds``; also written to ``<run>/analyze.json``.
+    """
     import jax
 
+    from policies import base as pbase
     from s2a2_jax import evaluate as ev
-    from s2a2_jax import trainer
-    from s2a2_jax.run import _console, make_pipeline, run_dir
+    from s2a2_jax import workspace
 
-    out = run_dir(cfg)
-    ckpt = trainer.load_checkpoint(out / "checkpoints")
-    pcfg = trainer.config_from_dict(ckpt.config)
-    model = trainer.restore_model(ckpt, seed_index=0, cfg=pcfg)
+    out = workspace.run_dir(cfg)
+    trained = workspace.load_trained(cfg)
+    model = trained.model(0)
     if not hasattr(model, "latents"):
         raise ValueError(
             f"policy {cfg.policy!r} does not expose latents(obs, key); the analyze stage needs it"
         )
-    from policies import base as pbase
-
     t0 = time.perf_counter()
     res = ev.evaluate(
-        make_pipeline(cfg),
-        pcfg,
+        workspace.make_pipeline(cfg),
+        trained.policy_config,
         pbase.split(model),
         jax.random.key(30_000 + cfg.seed),
         n_episodes=cfg.eval_episodes,
@@ -197,6 +201,6 @@ def run(cfg) -> dict:
     title = f"{cfg.task} / {cfg.policy} / {cfg.condition}"
     info = analyze_result(res, out, title, seed=cfg.seed)
     info["seconds"] = time.perf_counter() - t0
-    (out / "analyze.json").write_text(json.dumps(info, indent=1))
-    _console().print(f"[green]t-SNE[/] of {info['points']} inferences -> {info['plot']}")
+    workspace.write_json(out / "analyze.json", info)
+    workspace.console().print(f"[green]t-SNE[/] of {info['points']} inferences -> {info['plot']}")
     return info

@@ -1,21 +1,66 @@
-"""Run configuration for ``train.py``: one frozen dataclass, named presets, validated names.
+"""Run configuration for ``train.py``: one frozen dataclass, its presets, its nested groups.
 
-Every field has a one-line docstring; tyro turns them into ``--help``. A preset fixes a consistent
-set of defaults (``quick`` for a CPU laptop, ``ci`` for the test machine, ``paper`` for the paper's
-settings); any flag given after it overrides it.
+tyro turns :class:`RunConfig` into the command line (every field docstring is its ``--help``;
+``Literal`` fields list their choices). The run-level fields default to None, meaning "not given":
+:meth:`RunConfig.resolve` fills them, after parsing, from :data:`DEFAULTS`, then the named
+preset's table (:data:`PRESETS`), then, for ``--preset paper``, the paper's per-task and
+per-policy values, so ``--preset paper --task li --policy diffusion`` gets li's steps and
+diffusion's batch, and any flag given explicitly wins. Knowing which flags were given also lets
+the stages after ``train`` check them against the run's saved config
+(:meth:`RunConfig.with_saved`).
+
+The preset is a plain ``--preset NAME`` choice rather than a tyro subcommand
+(``tyro.extras.overridable_config_cli`` makes it positional), so ``--preset NAME`` may stand
+anywhere on the line.
+
+Two nested groups reach the dataclasses below the run:
+
+* ``--model.*`` (:class:`ModelOverrides`): fields of the policy's config dataclass (``--policy``
+  stays the policy's name, so the group cannot be called ``--policy.*``), generated from the four
+  policy config classes; a field the chosen policy lacks is an error naming the valid ones.
+* ``--audio.*`` (:class:`AudioSettings`): the microphone arrays, the room and the fields of
+  ``audio.frontend.AudioConfig`` (map variant, MUSIC, NMF, spectrogram).
+
+Values of both groups that the run does not give are filled from the policy preset and the
+front-end preset at :meth:`RunConfig.resolve`, so a saved run config holds every value.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
-from typing import Literal
+from typing import Annotated, Any, Literal, get_args
 
-TASKS = ("localization", "identification", "li", "exploratory")
-POLICIES = ("act", "diffusion", "vqbet", "pi0")
-CONDITIONS = ("baseline", "s2a2", "wo_spec", "wo_spat")
-POLICY_PRESETS = ("paper", "tiny", "quick", "ci")
-STAGES = ("collect", "train", "eval", "all", "analyze", "export")
+import tyro
+
+from s2a2_jax import vocab
+from s2a2_jax.config_groups import (
+    AudioSettings,
+    ModelOverrides,
+    TableSettings,
+    choice_arg,
+    given,
+    policy_config,
+    resolve_audio,
+    resolve_model,
+    tupled,
+)
+from s2a2_jax.vocab import Condition, Policy, PolicyPreset, Stage, Task
+
+RunPreset = Literal["quick", "ci", "paper"]
+#: Run presets: ``quick`` (the whole loop on a CPU laptop in minutes: small images and networks,
+#: few demonstrations; it shows the machinery works, not the paper's numbers), ``ci`` (seconds,
+#: for tests), ``paper`` (the paper's settings, GPU).
+RUN_PRESETS: tuple[str, ...] = get_args(RunPreset)
+
+#: Stages that use a trained run and read its saved config.
+AFTER_TRAIN: tuple[str, ...] = ("eval", "analyze", "export")
+
+#: Fields a stage after ``train`` may take from the command line; any other flag must agree with
+#: the run's saved config.
+SAFE_AFTER_TRAIN = frozenset(
+    "stage data_dir out_dir run_name resume overwrite eval_episodes video_episodes "
+    "export_dir table".split()
+)
 
 #: Paper (Appendix, simulation setup): demonstrations and training steps per task.
 PAPER_EPISODES = {"localization": 100, "identification": 100, "li": 200, "exploratory": 200}
@@ -28,155 +73,37 @@ PAPER_STEPS = {
 #: Paper (hyperparameter table): batch size per policy.
 PAPER_BATCH = {"act": 8, "diffusion": 32, "vqbet": 32, "pi0": 4}
 
+#: The value of every run-level field nobody set (the ``quick`` preset).
+DEFAULTS: dict[str, Any] = dict(
+    preset="quick",
+    task="localization",
+    policy="act",
+    condition="s2a2",
+    policy_preset="quick",
+    seed=0,
+    n_seeds=1,
+    steps=800,
+    batch_size=8,
+    lr_scale=1.0,
+    episodes=12,
+    episode_steps=400,
+    image_size=64,
+    audio_rate_hz=10,
+    solver_iterations=5,
+    solver_ls_iterations=8,
+    collect_batch=8,
+    eval_every=0,
+    eval_episodes=10,
+    checkpoint_every=1_000,
+    keep_checkpoints=3,
+    log_every=50,
+    video_episodes=2,
+)
 
-def check_choice(kind: str, value: str, valid) -> str:
-    """Returns ``value`` if it is in ``valid``; else raises ValueError naming the choices."""
-    valid = tuple(valid)
-    if value in valid:
-        return value
-    close = difflib.get_close_matches(str(value), valid, n=1)
-    hint = f" Did you mean {close[0]!r}?" if close else ""
-    raise ValueError(f"unknown {kind} {value!r}; valid: {', '.join(valid)}.{hint}")
-
-
-@dataclasses.dataclass(frozen=True)
-class RunConfig:
-    """One S2A2 run: collect demonstrations, train a policy, evaluate it, export it."""
-
-    stage: Literal["collect", "train", "eval", "all", "analyze", "export"] = "all"
-    """What to run: collect demos, train, eval a checkpoint, all three, analyze latents, export."""
-    preset: str = "quick"
-    """Named preset that set these defaults (quick, ci, paper); recorded with the run."""
-    task: str = "localization"
-    """Task: localization, identification, li (localization & identification), exploratory."""
-    policy: str = "act"
-    """Policy network: act, diffusion, vqbet, pi0."""
-    condition: str = "s2a2"
-    """Input condition: baseline (RGB+state), s2a2 (all), wo_spec (no spectrogram), wo_spat."""
-    policy_preset: str = "quick"
-    """Policy size preset: paper (the paper's networks), tiny, quick (CPU laptop), ci (smallest)."""
-    seed: int = 0
-    """Base random seed; seed i of a multi-seed run uses seed + i."""
-    n_seeds: int = 1
-    """Seeds trained at once (vmapped over seeds; the paper runs 3 per cell)."""
-    steps: int = 800
-    """Training steps."""
-    batch_size: int = 8
-    """Training batch size (global, split over devices)."""
-    lr_scale: float = 1.0
-    """Multiplier on the policy preset's learning rate (1.0 = the paper's value)."""
-    episodes: int = 12
-    """Expert demonstrations to collect (only successful ones enter the dataset)."""
-    episode_steps: int = 400
-    """Control steps per episode at 30 Hz (the paper's limit: 700, about 23 s; the expert needs
-    about 280 for localization, identification and li, up to 570 for exploratory)."""
-    image_size: int = 64
-    """Side of the square camera images, acoustic map and spectrogram fed to the policy (px)."""
-    audio_rate_hz: int = 10
-    """Acoustic feature update rate in Hz (1 to 30; the paper uses 10)."""
-    solver_iterations: int = 5
-    """MJX constraint-solver iterations (MuJoCo Playground's 5; the pads' soft contacts hold)."""
-    solver_ls_iterations: int = 8
-    """MJX line-search iterations (Playground's recipe: 8)."""
-    collect_batch: int = 8
-    """Environments simulated in parallel during collection."""
-    data_dir: str = "data"
-    """Where datasets live (one sub-folder per task and resolution)."""
-    out_dir: str = "runs"
-    """Where runs write checkpoints, metrics, plots and videos."""
-    run_name: str = ""
-    """Run folder name under out_dir (default: <task>_<policy>_<condition>_s<seed>)."""
-    eval_every: int = 0
-    """Evaluate every this many training steps (0: only at the end)."""
-    eval_episodes: int = 10
-    """Episodes evaluated in parallel (the paper evaluates 100)."""
-    checkpoint_every: int = 1_000
-    """Write a checkpoint every this many steps (and always at the end)."""
-    keep_checkpoints: int = 3
-    """How many of the latest checkpoints to keep."""
-    log_every: int = 50
-    """Fetch and log training metrics every this many steps."""
-    resume: bool = False
-    """Continue the run in run_name from its latest checkpoint."""
-    overwrite: bool = False
-    """Start the run in run_name afresh, deleting its checkpoints (else a finished run is kept)."""
-    video_episodes: int = 2
-    """Evaluation episodes written to the run's video (0 to skip)."""
-    export_dir: str = ""
-    """Export destination for --stage export (default: <run>/export)."""
-
-    def __post_init__(self):
-        check_choice("task", self.task, TASKS)
-        check_choice("policy", self.policy, POLICIES)
-        check_choice("condition", self.condition, CONDITIONS)
-        check_choice("policy preset", self.policy_preset, POLICY_PRESETS)
-        check_choice("preset", self.preset, PRESETS)
-        positive = (
-            "steps batch_size episodes episode_steps image_size collect_batch eval_episodes "
-            "checkpoint_every keep_checkpoints log_every n_seeds solver_iterations "
-            "solver_ls_iterations"
-        ).split()
-        for name in positive:
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(
-                    f"--{name.replace('_', '-')} must be a positive integer, got {v!r}"
-                )
-        if not 1 <= self.audio_rate_hz <= 30 or 30 % self.audio_rate_hz:
-            raise ValueError(
-                f"--audio-rate-hz must divide the 30 Hz control rate (1, 2, 3, 5, 6, 10, 15, 30), "
-                f"got {self.audio_rate_hz}"
-            )
-        if self.eval_every < 0 or self.video_episodes < 0:
-            raise ValueError("--eval-every and --video-episodes must be >= 0")
-        if self.image_size < 16:
-            raise ValueError(f"--image-size must be >= 16 px, got {self.image_size}")
-        if not self.lr_scale > 0:
-            raise ValueError(f"--lr-scale must be > 0, got {self.lr_scale}")
-
-    @property
-    def env_overrides(self) -> dict:
-        """``envs.make`` overrides of this run (the physics solver's iterations)."""
-        return {"iterations": self.solver_iterations, "ls_iterations": self.solver_ls_iterations}
-
-    @property
-    def name(self) -> str:
-        """The run folder name."""
-        return self.run_name or f"{self.task}_{self.policy}_{self.condition}_s{self.seed}"
-
-
-def _paper(**kw) -> RunConfig:
-    return RunConfig(
-        preset="paper",
-        episode_steps=700,
-        policy_preset="paper",
-        steps=PAPER_STEPS["localization"],
-        batch_size=PAPER_BATCH["act"],
-        episodes=PAPER_EPISODES["localization"],
-        image_size=224,
-        # The host holds a batch's records until its last episode ends: at 224 px, 128
-        # episodes of up to 700 steps are at most 49 GB (256 would be 99 GB).
-        collect_batch=128,
-        eval_every=10_000,
-        eval_episodes=100,
-        checkpoint_every=10_000,
-        n_seeds=3,
-        log_every=100,
-        video_episodes=4,
-        **kw,
-    )
-
-
-#: Named presets. ``quick``: the whole loop on a 2-core CPU in minutes (small images and networks,
-#: few demonstrations: it shows the machinery works, not the paper's numbers). ``ci``: seconds, for
-#: tests. ``paper``: the paper's settings (GPU).
-PRESETS: dict[str, RunConfig] = {}
-
-
-def _build_presets() -> None:
-    PRESETS["quick"] = RunConfig()
-    PRESETS["ci"] = RunConfig(
-        preset="ci",
+#: What each run preset changes in :data:`DEFAULTS`.
+PRESETS: dict[str, dict[str, Any]] = {
+    "quick": {},
+    "ci": dict(
         policy_preset="ci",
         steps=4,
         batch_size=2,
@@ -188,29 +115,299 @@ def _build_presets() -> None:
         checkpoint_every=2,
         log_every=2,
         video_episodes=1,
+    ),
+    "paper": dict(
+        episode_steps=700,
+        policy_preset="paper",
+        image_size=224,
+        # The host holds a batch's records until its last episode ends: at 224 px, 128
+        # episodes of up to 700 steps are at most 49 GB (256 would be 99 GB).
+        collect_batch=128,
+        eval_episodes=100,
+        checkpoint_every=10_000,
+        n_seeds=3,
+        log_every=100,
+        video_episodes=4,
+    ),
+}
+
+#: ``--preset paper`` fields that follow the task or the policy.
+_PAPER_PER = {"steps": "task", "episodes": "task", "eval_every": "task", "batch_size": "policy"}
+
+
+def _paper_values(task: str, policy: str) -> dict[str, Any]:
+    steps = PAPER_STEPS[task]
+    return dict(
+        steps=steps,
+        episodes=PAPER_EPISODES[task],
+        eval_every=steps // 10,
+        batch_size=PAPER_BATCH[policy],
     )
-    PRESETS["paper"] = _paper()
 
 
-def preset(name: str, **overrides) -> RunConfig:
-    """The named preset with ``overrides`` applied; paper defaults follow the task and policy."""
-    check_choice("preset", name, PRESETS)
-    base = PRESETS[name]
-    if name == "paper":
-        task = overrides.get("task", base.task)
-        policy = overrides.get("policy", base.policy)
-        check_choice("task", task, TASKS)
-        check_choice("policy", policy, POLICIES)
-        base = dataclasses.replace(
-            base,
-            steps=PAPER_STEPS[task],
-            episodes=PAPER_EPISODES[task],
-            batch_size=PAPER_BATCH[policy],
-            eval_every=PAPER_STEPS[task] // 10,
+# ---------------------------------------------------------------------------------- flags
+
+
+def _hint(name: str) -> str:
+    """The ``(default: ...)`` text of a run-level field: its value under each preset."""
+    values = {p: PRESETS[p].get(name, DEFAULTS[name]) for p in RUN_PRESETS}
+    if name in _PAPER_PER:
+        values["paper"] = f"per {_PAPER_PER[name]}"
+    if len(set(map(str, values.values()))) == 1:
+        return f"(default: {values['quick']})"
+    rest = "; ".join(f"{p}: {v}" for p, v in values.items() if p != "quick")
+    return f"(default: {values['quick']}; {rest})"
+
+
+def _flag(name: str, metavar: str | None = None) -> Any:
+    return tyro.conf.arg(metavar=metavar, help_behavior_hint=_hint(name))
+
+
+def _pick(kind: str, valid: tuple[str, ...], name: str) -> tuple:
+    return (choice_arg(kind, valid), tyro.conf.arg(help_behavior_hint=_hint(name)))
+
+
+# ---------------------------------------------------------------------------------- the run
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """One S2A2 run: collect demonstrations, train a policy, evaluate it, export it."""
+
+    stage: Annotated[Stage, choice_arg("stage", vocab.STAGES)] = "all"
+    """What to run: collect demos, train, eval a checkpoint, all three, analyze latents, export."""
+    preset: Annotated[RunPreset | None, *_pick("preset", RUN_PRESETS, "preset")] = None
+    """Named preset of the defaults below (quick, ci, paper); recorded with the run."""
+    task: Annotated[Task | None, *_pick("task", vocab.TASKS, "task")] = None
+    """Task: localization, identification, li (localization & identification), exploratory."""
+    policy: Annotated[Policy | None, *_pick("policy", vocab.POLICIES, "policy")] = None
+    """Policy network: act, diffusion, vqbet, pi0."""
+    condition: Annotated[Condition | None, *_pick("condition", vocab.CONDITIONS, "condition")] = (
+        None
+    )
+    """Input condition: baseline (RGB+state), s2a2 (all), wo_spec (no spectrogram), wo_spat."""
+    policy_preset: Annotated[
+        PolicyPreset | None, *_pick("policy preset", vocab.POLICY_PRESETS, "policy_preset")
+    ] = None
+    """Policy size preset: paper (the paper's networks), tiny, quick (CPU laptop), ci (smallest)."""
+    seed: Annotated[int | None, _flag("seed", "INT")] = None
+    """Base random seed; seed i of a multi-seed run uses seed + i."""
+    n_seeds: Annotated[int | None, _flag("n_seeds", "INT")] = None
+    """Seeds trained at once (vmapped over seeds; the paper runs 3 per cell)."""
+    steps: Annotated[int | None, _flag("steps", "INT")] = None
+    """Training steps."""
+    batch_size: Annotated[int | None, _flag("batch_size", "INT")] = None
+    """Training batch size (global, split over devices)."""
+    lr_scale: Annotated[float | None, _flag("lr_scale", "FLOAT")] = None
+    """Multiplier on the policy preset's learning rate (1.0 = the paper's value)."""
+    episodes: Annotated[int | None, _flag("episodes", "INT")] = None
+    """Expert demonstrations to collect (only successful ones enter the dataset)."""
+    episode_steps: Annotated[int | None, _flag("episode_steps", "INT")] = None
+    """Control steps per episode at 30 Hz (the paper's limit: 700, about 23 s; the expert needs
+    about 280 for localization, identification and li, up to 570 for exploratory)."""
+    image_size: Annotated[int | None, _flag("image_size", "INT")] = None
+    """Side of the square camera images, acoustic map and spectrogram fed to the policy (px)."""
+    audio_rate_hz: Annotated[int | None, _flag("audio_rate_hz", "INT")] = None
+    """Acoustic feature update rate in Hz (1 to 30; the paper uses 10)."""
+    solver_iterations: Annotated[int | None, _flag("solver_iterations", "INT")] = None
+    """MJX constraint-solver iterations (MuJoCo Playground's 5; the pads' soft contacts hold)."""
+    solver_ls_iterations: Annotated[int | None, _flag("solver_ls_iterations", "INT")] = None
+    """MJX line-search iterations (Playground's recipe: 8)."""
+    collect_batch: Annotated[int | None, _flag("collect_batch", "INT")] = None
+    """Environments simulated in parallel during collection."""
+    data_dir: str = "data"
+    """Where datasets live (one sub-folder per task and resolution)."""
+    out_dir: str = "runs"
+    """Where runs write checkpoints, metrics, plots and videos."""
+    run_name: str = ""
+    """Run folder name under out_dir (default: <task>_<policy>_<condition>_s<seed>)."""
+    eval_every: Annotated[int | None, _flag("eval_every", "INT")] = None
+    """Evaluate every this many training steps (0: only at the end)."""
+    eval_episodes: Annotated[int | None, _flag("eval_episodes", "INT")] = None
+    """Episodes evaluated in parallel (the paper evaluates 100)."""
+    checkpoint_every: Annotated[int | None, _flag("checkpoint_every", "INT")] = None
+    """Write a checkpoint every this many steps (and always at the end)."""
+    keep_checkpoints: Annotated[int | None, _flag("keep_checkpoints", "INT")] = None
+    """How many of the latest checkpoints to keep."""
+    log_every: Annotated[int | None, _flag("log_every", "INT")] = None
+    """Fetch and log training metrics every this many steps."""
+    resume: bool = False
+    """Continue the run in run_name from its latest checkpoint."""
+    overwrite: bool = False
+    """Start the run in run_name afresh, deleting its checkpoints (else a finished run is kept)."""
+    video_episodes: Annotated[int | None, _flag("video_episodes", "INT")] = None
+    """Evaluation episodes written to the run's video (0 to skip)."""
+    export_dir: str = ""
+    """Export destination for --stage export (default: <run>/export)."""
+    audio: AudioSettings = AudioSettings()
+    """Microphone arrays, room and audio front-end."""
+    model: ModelOverrides = ModelOverrides()
+    """Fields of the policy's config."""
+    table: TableSettings = TableSettings()
+    """The grid of ``--stage table`` (tasks, policies, conditions, results folder)."""
+
+    def __post_init__(self):
+        for kind, value, valid in (
+            ("stage", self.stage, vocab.STAGES),
+            ("preset", self.preset, RUN_PRESETS),
+            ("task", self.task, vocab.TASKS),
+            ("policy", self.policy, vocab.POLICIES),
+            ("condition", self.condition, vocab.CONDITIONS),
+            ("policy preset", self.policy_preset, vocab.POLICY_PRESETS),
+        ):
+            if value is not None:
+                vocab.check_choice(kind, value, valid)
+        positive = (
+            "steps batch_size episodes episode_steps image_size collect_batch eval_episodes "
+            "checkpoint_every keep_checkpoints log_every n_seeds solver_iterations "
+            "solver_ls_iterations"
+        ).split()
+        for name in positive:
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int) and v >= 1):
+                raise ValueError(
+                    f"--{name.replace('_', '-')} must be a positive integer, got {v!r}"
+                )
+        hz = self.audio_rate_hz
+        if hz is not None and (not 1 <= hz <= 30 or 30 % hz):
+            raise ValueError(
+                f"--audio-rate-hz must divide the 30 Hz control rate (1, 2, 3, 5, 6, 10, 15, 30), "
+                f"got {hz}"
+            )
+        for name in ("eval_every", "video_episodes"):
+            if getattr(self, name) is not None and getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0")
+        if self.image_size is not None and self.image_size < 16:
+            raise ValueError(f"--image-size must be >= 16 px, got {self.image_size}")
+        if self.lr_scale is not None and not self.lr_scale > 0:
+            raise ValueError(f"--lr-scale must be > 0, got {self.lr_scale}")
+
+    # ---- resolution ------------------------------------------------------------------------
+
+    @property
+    def resolved(self) -> bool:
+        """Whether every run-level field holds a value (see :meth:`resolve`)."""
+        return all(getattr(self, k) is not None for k in DEFAULTS)
+
+    def resolve(self) -> RunConfig:
+        """Every field not given filled: :data:`DEFAULTS`, the preset's table, the paper's
+        per-task and per-policy values (``--preset paper``), the policy preset's model fields
+        and the front-end preset's audio fields. Fields given keep their values.
+
+        Raises:
+            ValueError: a ``--model.*`` field the policy lacks, or an invalid combination.
+        """
+        given = {k: getattr(self, k) for k in DEFAULTS if getattr(self, k) is not None}
+        name = given.get("preset", DEFAULTS["preset"])
+        vals = dict(DEFAULTS, **PRESETS[name])
+        task, policy = given.get("task", vals["task"]), given.get("policy", vals["policy"])
+        if name == "paper":
+            vals.update(_paper_values(task, policy))
+        vals.update(given)
+        cfg = dataclasses.replace(self, **vals)
+        audio = resolve_audio(self.audio)
+        model = resolve_model(
+            cfg.policy, cfg.policy_preset, cfg.condition, cfg.image_size, audio, self.model
         )
-    return dataclasses.replace(base, **overrides)
+        return dataclasses.replace(cfg, audio=audio, model=model)
+
+    def policy_config(self, norm_stats: Any = None) -> Any:
+        """The run's policy config (its preset, condition, ``--model.*`` fields, resolution and
+        map channels), with ``norm_stats`` when given."""
+        r = self if self.resolved else self.resolve()
+        return policy_config(
+            r.policy, r.policy_preset, r.condition, r.image_size, r.audio, r.model, norm_stats
+        )
+
+    @property
+    def env_overrides(self) -> dict:
+        """``envs.make`` overrides of this run (the physics solver's iterations)."""
+        r = self if self.resolved else self.resolve()
+        return {"iterations": r.solver_iterations, "ls_iterations": r.solver_ls_iterations}
+
+    @property
+    def name(self) -> str:
+        """The run folder name."""
+        if self.run_name:
+            return self.run_name
+        r = self if self.resolved else self.resolve()
+        return f"{r.task}_{r.policy}_{r.condition}_s{r.seed}"
+
+    # ---- saved configs ---------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able dict (:meth:`from_dict` reads it back)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RunConfig:
+        """Reads :meth:`to_dict`'s output (also from runs saved before the nested groups).
+
+        Raises:
+            ValueError: a key that is no field (names the valid ones).
+        """
+        d = dict(d)
+        groups = {"audio": AudioSettings, "model": ModelOverrides, "table": TableSettings}
+        for key, group in groups.items():
+            sub = d.pop(key, None) or {}
+            valid = [f.name for f in dataclasses.fields(group)]
+            for k in sub:
+                vocab.check_choice(f"saved {key} field", k, valid)
+            d[key] = group(**{k: tupled(v) for k, v in sub.items()})
+        valid = [f.name for f in dataclasses.fields(cls)]
+        for k in d:
+            vocab.check_choice("saved run config field", k, valid)
+        return cls(**d)
+
+    def explicit(self) -> dict[str, Any]:
+        """The fields given (not None), with ``audio.`` / ``model.`` names for the groups."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name == "table":
+                continue
+            if f.name in ("audio", "model"):
+                out.update({f"{f.name}.{k}": x for k, x in given(v).items()})
+            elif v is not None:
+                out[f.name] = v
+        return out
+
+    def with_saved(self, saved: RunConfig) -> RunConfig:
+        """This command line applied to a trained run's saved config (stages after ``train``).
+
+        The fields in :data:`SAFE_AFTER_TRAIN` come from this config when given; every other
+        field is the saved one, and giving it with another value is an error.
+
+        Raises:
+            ValueError: a flag that contradicts the saved config, naming both values.
+        """
+        saved = saved if saved.resolved else saved.resolve()
+        conflicts = []
+        for key, value in self.explicit().items():
+            if key in SAFE_AFTER_TRAIN:
+                continue
+            group, _, sub = key.rpartition(".")
+            have = getattr(getattr(saved, group), sub) if group else getattr(saved, key)
+            if tupled(have) != value:
+                flag = "--" + key.replace("_", "-")
+                conflicts.append(f"{flag} {value!r} (the run has {have!r})")
+        if conflicts:
+            raise ValueError(
+                f"the run {saved.name!r} was trained with other settings: "
+                + "; ".join(conflicts)
+                + ". After training only --eval-episodes, --video-episodes, --export-dir, "
+                "--out-dir and --run-name may be given"
+            )
+        safe = {
+            k: getattr(self, k)
+            for k in SAFE_AFTER_TRAIN
+            if getattr(self, k) is not None and getattr(self, k) != ""
+        }
+        safe["run_name"] = self.run_name or saved.run_name
+        return dataclasses.replace(saved, **safe)
 
 
-# PRESETS must exist before RunConfig instances validate their own preset name.
-PRESETS.update(dict.fromkeys(("quick", "ci", "paper")))
-_build_presets()
+def preset(name: str, **overrides: Any) -> RunConfig:
+    """The resolved run config of preset ``name`` with ``overrides`` given."""
+    vocab.check_choice("preset", name, RUN_PRESETS)
+    return RunConfig(preset=name, **overrides).resolve()

@@ -162,22 +162,9 @@ class Pipeline:
         return jax.default_backend() == "cpu" if u is None else bool(u)
 
     def env_step(self, env_state, action):
-        """``env.step``, with the physics substeps unrolled when :attr:`unroll_physics` is set.
-
-        The unrolled form reproduces ``env.step`` exactly (the same control clipping, the same
-        ``mjx.step`` sequence, the same bookkeeping: the environment's ``_control`` and
-        ``_finish``, which its own flat rollouts use too).
-        """
-        env = self.env
-        if not self.unroll_physics or not hasattr(env, "_finish"):
-            return env.step(env_state, action)
-        from mujoco import mjx
-
-        ctrl, bad = env._control(env_state, action)
-        d = env_state.data.replace(ctrl=ctrl)
-        for _ in range(env.n_substeps):
-            d = mjx.step(env.mjx_model, d)
-        return env._finish(env_state, d, bad)
+        """``env.step(env_state, action, unroll=self.unroll_physics)``: the physics substeps
+        unrolled when :attr:`unroll_physics` is set (the same operations as the scanned form)."""
+        return self.env.step(env_state, action, unroll=self.unroll_physics)
 
     def _images(self, env_state) -> jax.Array:
         s = self.obs_config.image_size

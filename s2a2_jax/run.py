@@ -1,61 +1,112 @@
 """The stages behind ``train.py``: collect, train, eval (and all three), analyze, export.
 
 Each stage reads and writes plain folders, so stages can run separately and a killed stage
-resumes: ``<data_dir>/<task>_<size>px`` (the dataset, :mod:`s2a2_jax.data`) and
-``<out_dir>/<run_name>/`` (``checkpoints/``, ``metrics.jsonl``, ``tb/``, ``eval.json``,
-``summary.json``, ``loss.png``, ``success.png``, ``eval.gif``).
+resumes: the dataset (``<data_dir>/<task>_<size>px``, :mod:`s2a2_jax.data`) and the run folder
+(:mod:`s2a2_jax.workspace`). Every stage takes a resolved config
+(``s2a2_jax.workspace.resolve_stage``); the stages after training get the run's saved one.
+Plots, the video and the summary table are :mod:`s2a2_jax.report`'s.
+
+JAX's persistent compilation cache (:func:`enable_compilation_cache`) keeps compiled programs
+between processes, so a second stage or a second run of the same shapes does not recompile.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from s2a2_jax import report, workspace
 from s2a2_jax.config import RunConfig
 
-
-def _console():
-    from rich.console import Console
-
-    return Console()
+#: Environment variable naming the compilation cache folder ("off", "0" or "" disables it).
+CACHE_ENV = "S2A2_COMPILATION_CACHE"
 
 
-def policy_config(cfg: RunConfig, norm_stats=None):
-    """The policy config of a run: its preset and condition at the run's resolution."""
-    import policies
-
-    s = cfg.image_size
-    pcfg = policies.config(
-        cfg.policy,
-        preset=cfg.policy_preset,
-        condition=cfg.condition,
-        image_hw=(s, s),
-        map_hw=(s, s),
-        spec_hw=(s, s),
-    )
-    if norm_stats is not None:
-        pcfg = pcfg.with_norm_stats(norm_stats)
-    return pcfg
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/s2a2_jax/jax``, else ``~/.cache/s2a2_jax/jax``."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "s2a2_jax" / "jax"
 
 
-def make_pipeline(cfg: RunConfig):
-    """The task's environment inside the observation pipeline at the run's resolution."""
-    import envs
-    from s2a2_jax.pipeline import ObsConfig, Pipeline
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Turns on JAX's persistent compilation cache; call it before anything compiles.
 
-    env = envs.make(cfg.task, **cfg.env_overrides)
-    return Pipeline(
-        env, obs_config=ObsConfig(image_size=cfg.image_size, audio_rate_hz=cfg.audio_rate_hz)
-    )
+    Args:
+        path: the cache folder; default ``$S2A2_COMPILATION_CACHE`` if set, else
+            :func:`default_cache_dir`. ``"off"``, ``"0"`` or ``""`` leave the cache off.
+
+    Returns:
+        The folder in use, or None when the cache stays off.
+    """
+    import jax
+
+    if path is None:
+        path = os.environ.get(CACHE_ENV, str(default_cache_dir()))
+    if str(path).strip().lower() in ("", "0", "off", "false", "no"):
+        return None
+    folder = Path(path).expanduser()
+    folder.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    # JAX's default threshold (1 s) skips most CPU compiles; cache everything but the trivial.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return folder
 
 
-def run_dir(cfg: RunConfig) -> Path:
-    return Path(cfg.out_dir) / cfg.name
+class CompileStats:
+    """Totals of XLA compilation while used as a context manager (``jax.monitoring`` events).
+
+    Attributes:
+        compile_seconds: time in the backend compile step (a cache hit counts its read).
+        compiles: programs that went through it.
+        cache_hits: programs read from the persistent compilation cache.
+        saved_seconds: compile time the cache hits saved (as the cache recorded it).
+    """
+
+    _COMPILE = "/jax/core/compile/backend_compile_duration"
+    _SAVED = "/jax/compilation_cache/compile_time_saved_sec"
+    _HIT = "/jax/compilation_cache/cache_hits"
+
+    def __init__(self):
+        self.compile_seconds = 0.0
+        self.compiles = 0
+        self.cache_hits = 0
+        self.saved_seconds = 0.0
+
+    def _on_duration(self, event: str, seconds: float, **_):
+        if event == self._COMPILE:
+            self.compile_seconds += seconds
+            self.compiles += 1
+        elif event == self._SAVED:
+            self.saved_seconds += seconds
+
+    def _on_event(self, event: str, **_):
+        if event == self._HIT:
+            self.cache_hits += 1
+
+    def __enter__(self) -> CompileStats:
+        import jax
+
+        jax.monitoring.register_event_duration_secs_listener(self._on_duration)
+        jax.monitoring.register_event_listener(self._on_event)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import jax
+
+        jax.monitoring.unregister_event_duration_listener(self._on_duration)
+        jax.monitoring.unregister_event_listener(self._on_event)
+
+    def as_dict(self) -> dict[str, float]:
+        return {
+            "compile_seconds": self.compile_seconds,
+            "compiles": self.compiles,
+            "cache_hits": self.cache_hits,
+            "saved_seconds": self.saved_seconds,
+        }
 
 
 # ---------------------------------------------------------------------------------- collect
@@ -63,18 +114,27 @@ def run_dir(cfg: RunConfig) -> Path:
 
 def stage_collect(cfg: RunConfig) -> Path:
     """Collects (or completes) the task's dataset; returns its folder."""
-    from s2a2_jax import data
+    import json
 
-    root = data.dataset_dir(cfg.data_dir, cfg.task, cfg.image_size)
+    from s2a2_jax import collect
+
+    root = workspace.dataset_root(cfg)
     meta_path = root / "dataset.json"
     if meta_path.is_file():
         meta = json.loads(meta_path.read_text())
         have = len(meta.get("episodes", []))
         if meta.get("complete") and have >= cfg.episodes:
-            _console().print(f"[green]dataset[/] {root}: {have} episodes already collected")
+            workspace.console().print(
+                f"[green]dataset[/] {root}: {have} episodes already collected"
+            )
             return root
+    if cfg.audio != workspace.default_audio():
+        raise ValueError(
+            "collection records the default arrays, room and front-end; --audio.* flags other "
+            "than the defaults reach evaluation only (collect with the defaults)"
+        )
     t0 = time.perf_counter()
-    data.collect(
+    collect.collect(
         cfg.task,
         cfg.episodes,
         cfg.seed,
@@ -89,7 +149,7 @@ def stage_collect(cfg: RunConfig) -> Path:
     dt = time.perf_counter() - t0
     steps = sum(e["length"] for e in meta["episodes"])
     size = sum(e.get("bytes", 0) for e in meta["episodes"])
-    _console().print(
+    workspace.console().print(
         f"[green]collected[/] {len(meta['episodes'])} demonstrations ({meta['n_failed']} failed "
         f"attempts dropped), {steps} steps in {dt:.1f} s, {size / 1e6:.1f} MB -> {root}"
     )
@@ -131,29 +191,29 @@ class _Evaluator:
 
 
 def stage_train(cfg: RunConfig):
-    """Trains ``n_seeds`` seeds of the policy on the dataset; returns the TrainResult."""
+    """Trains ``n_seeds`` seeds of the policy on the dataset; returns the TrainResult (None when
+    the run already holds a finished checkpoint)."""
     import jax
 
-    from s2a2_jax import data, trainer
+    from s2a2_jax import data
+    from s2a2_jax.train import Trainer
 
-    out = run_dir(cfg)
-    ckpt_dir = out / "checkpoints"
-    if not cfg.resume and not cfg.overwrite and ckpt_dir.is_dir():
-        done = _latest_step(ckpt_dir)
+    out = workspace.run_dir(cfg)
+    if not cfg.resume and not cfg.overwrite:
+        done = workspace.latest_step(workspace.checkpoint_dir(cfg))
         if done is not None and done >= cfg.steps:
-            _console().print(
+            workspace.console().print(
                 f"[yellow]train[/] {out} already holds a checkpoint at step {done} >= --steps "
                 f"{cfg.steps}: keeping it (--overwrite retrains, --resume --steps N continues)"
             )
             return None
         if done is not None:
             raise ValueError(
-                f"{ckpt_dir} holds an unfinished run (step {done} of {cfg.steps}): pass --resume "
-                "to continue it or --overwrite to start again"
+                f"{workspace.checkpoint_dir(cfg)} holds an unfinished run (step {done} of "
+                f"{cfg.steps}): pass --resume to continue it or --overwrite to start again"
             )
-    root = data.dataset_dir(cfg.data_dir, cfg.task, cfg.image_size)
-    ds = data.Dataset(root, task=cfg.task, image_size=cfg.image_size)
-    pcfg = policy_config(cfg, ds.stats)
+    ds = data.Dataset(workspace.dataset_root(cfg), task=cfg.task, image_size=cfg.image_size)
+    pcfg = cfg.policy_config(ds.stats)
     seeds = list(range(cfg.seed, cfg.seed + cfg.n_seeds))
     sampler = data.Sampler(
         ds,
@@ -164,12 +224,10 @@ def stage_train(cfg: RunConfig):
         seed=cfg.seed,
         exec_start=pcfg.exec_start,
     )
-    out.mkdir(parents=True, exist_ok=True)
-    _write_json(out / "run_config.json", dataclasses.asdict(cfg))
-    evaluator = None
+    workspace.save_run_config(cfg)
     eval_fn = None
     if cfg.eval_every:
-        evaluator = _Evaluator(cfg, pcfg, make_pipeline(cfg))
+        evaluator = _Evaluator(cfg, pcfg, workspace.make_pipeline(cfg))
 
         def eval_fn(state, step):
             rates, lows, highs = [], [], []
@@ -180,7 +238,7 @@ def stage_train(cfg: RunConfig):
                 highs.append(res.ci95[1])
             return {"success_rate": rates, "ci_low": lows, "ci_high": highs}
 
-    tr = trainer.Trainer(
+    tr = Trainer(
         pcfg,
         seeds=seeds,
         run_dir=out,
@@ -192,51 +250,44 @@ def stage_train(cfg: RunConfig):
         lr_scale=cfg.lr_scale,
         overwrite=cfg.overwrite,
     )
-    _console().print(
+    workspace.console().print(
         f"[bold]train[/] {cfg.policy} ({cfg.policy_preset}) / {cfg.condition} on {cfg.task}: "
         f"{len(ds)} demos, {sampler.n_steps} steps, batch {cfg.batch_size}, {cfg.steps} steps, "
         f"seeds {seeds}, devices {jax.device_count()}"
     )
     t0 = time.perf_counter()
     result = tr.fit(sampler.iterate, cfg.steps, resume=cfg.resume)
-    _console().print(f"[green]trained[/] {result.step} steps in {time.perf_counter() - t0:.1f} s")
+    workspace.console().print(
+        f"[green]trained[/] {result.step} steps in {time.perf_counter() - t0:.1f} s"
+    )
     return result
 
 
 # ---------------------------------------------------------------------------------- eval
 
 
-def _latest_step(ckpt_dir: Path) -> int | None:
-    steps = [int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit()]
-    return max(steps) if steps else None
-
-
 def stage_eval(cfg: RunConfig) -> dict:
     """Evaluates every seed of the run's latest checkpoint; writes eval.json, a video, plots."""
     import jax
 
-    from s2a2_jax import trainer
-
-    out = run_dir(cfg)
-    ckpt = trainer.load_checkpoint(out / "checkpoints")
-    pcfg = trainer.config_from_dict(ckpt.config)
-    pipeline = make_pipeline(cfg)
-    n_seeds = _n_seeds(ckpt)
+    out = workspace.run_dir(cfg)
+    trained = workspace.load_trained(cfg)
+    n_video = min(cfg.video_episodes, cfg.eval_episodes)
+    evaluator = _Evaluator(cfg, trained.policy_config, workspace.make_pipeline(cfg), n_video)
     results = []
     t0 = time.perf_counter()
-    evaluator = _Evaluator(cfg, pcfg, pipeline, n_video=min(cfg.video_episodes, cfg.eval_episodes))
-    for i in range(n_seeds):
-        model = trainer.restore_model(ckpt, seed_index=i, cfg=pcfg)
-        res = evaluator(model, jax.random.key(20_000 + cfg.seed))
+    for i in range(trained.n_seeds):
+        res = evaluator(trained.model(i), jax.random.key(20_000 + cfg.seed))
         results.append(res)
-        _console().print(f"seed {i}: {res.summary()}")
+        workspace.console().print(f"seed {i}: {res.summary()}")
     dt = time.perf_counter() - t0
     rates = np.array([r.success_rate for r in results])
     summary = {
         "task": cfg.task,
         "policy": cfg.policy,
         "condition": cfg.condition,
-        "checkpoint_step": int(ckpt.step),
+        "image_size": cfg.image_size,
+        "checkpoint_step": int(trained.checkpoint.step),
         "episodes_per_seed": cfg.eval_episodes,
         "success_rate_per_seed": rates.tolist(),
         "ci95_per_seed": [list(r.ci95) for r in results],
@@ -245,151 +296,52 @@ def stage_eval(cfg: RunConfig) -> dict:
         "eval_seconds": dt,
         "episodes": [r.records for r in results],
     }
-    _write_json(out / "eval.json", summary)
+    workspace.write_json(out / "eval.json", summary)
     if results and results[0].frames is not None:
-        write_video(out / "eval.gif", results[0].frames)
-    plot_run(out)
-    _print_summary(cfg, summary, out)
+        report.write_video(out / "eval.gif", results[0].frames)
+    report.plot_run(out)
+    report.print_summary(workspace.console(), cfg, summary, out)
     return summary
 
 
-def _n_seeds(ckpt) -> int:
-    seeds = getattr(ckpt, "seeds", None)
-    if seeds is not None:
-        return len(seeds)
-    return 1
+def stage_table(cfg: RunConfig) -> list[dict]:
+    """Runs the grid of ``cfg.table`` (each cell: collect if needed, train, evaluate) and writes
+    the results table; finished cells (their JSON under ``<results>/cells``) are skipped.
 
+    ``cfg`` stays unresolved: every cell resolves the same flags for its own task and policy
+    (``--preset paper`` gives each its paper steps, demonstrations and batch).
+    """
+    import dataclasses
 
-def _print_summary(cfg: RunConfig, summary: dict, out: Path) -> None:
-    from rich.table import Table
+    from s2a2_jax import table
 
-    t = Table(title=f"S2A2 {cfg.task} / {cfg.policy} / {cfg.condition}")
-    for c in ("seed", "success", "95% CI", "episodes"):
-        t.add_column(c, justify="right")
-    for i, (r, ci) in enumerate(
-        zip(summary["success_rate_per_seed"], summary["ci95_per_seed"], strict=True)
-    ):
-        t.add_row(
-            str(cfg.seed + i),
-            f"{r * 100:.1f}%",
-            f"[{ci[0] * 100:.1f}, {ci[1] * 100:.1f}]%",
-            str(summary["episodes_per_seed"]),
-        )
-    t.add_row(
-        "mean",
-        f"{summary['success_rate_mean'] * 100:.1f}% ± {summary['success_rate_std'] * 100:.1f}",
-        "",
-        "",
+    settings = cfg.table
+    grid = table.Grid(
+        tasks=tuple(settings.tasks),
+        policies=tuple(settings.policies),
+        conditions=tuple(settings.conditions),
     )
-    c = _console()
-    c.print(t)
-    c.print(f"outputs in {out}/ (eval.json, loss.png, success.png, eval.gif, tb/)")
+    results = Path(settings.results_dir or f"results/table_{cfg.preset or 'quick'}")
+    c = workspace.console()
+    c.print(
+        f"[bold]table[/] {len(grid.cells())} cells ({', '.join(grid.tasks)} x "
+        f"{', '.join(grid.policies)} x {', '.join(grid.conditions)}) -> {results}/"
+    )
+    base = dataclasses.replace(cfg, table=type(settings)())
+    cells = table.run_grid(
+        base, grid, results, run_cell=lambda cell: run(cell)["eval"], log=c.print
+    )
+    c.print(f"[green]table[/] {len(cells)} cells in {results}/ (table.md, table.csv, table.png)")
+    return cells
 
 
-# ---------------------------------------------------------------------------------- outputs
+def stage_export(cfg: RunConfig) -> Path:
+    """Exports seed 0 of the run's latest checkpoint to PyTorch (and ONNX); returns the folder."""
+    from s2a2_jax.export import convert
 
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    os.replace(tmp, path)
-
-
-def read_metrics(out: Path) -> list[dict]:
-    p = out / "metrics.jsonl"
-    if not p.is_file():
-        return []
-    return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
-
-
-def plot_run(out: Path) -> list[Path]:
-    """``loss.png`` (training loss against steps, per seed) and ``success.png`` (evaluation
-    success rate against steps, as the paper's Fig. 3) from ``metrics.jsonl`` and eval.json."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    recs = read_metrics(out)
-    written = []
-    train = [r for r in recs if r.get("kind") == "train" and "loss" in r]
-    if train:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        for s in sorted({r["seed"] for r in train}):
-            pts = [(r["step"], r["loss"]) for r in train if r["seed"] == s]
-            ax.plot(*zip(*pts, strict=True), label=f"seed {s}")
-        ax.set_xlabel("training step")
-        ax.set_ylabel("loss")
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(out / "loss.png", dpi=120)
-        plt.close(fig)
-        written.append(out / "loss.png")
-    evals = [r for r in recs if r.get("kind") == "eval" and "success_rate" in r]
-    final = None
-    if (out / "eval.json").is_file():
-        final = json.loads((out / "eval.json").read_text())
-    if evals or final:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        for s in sorted({r["seed"] for r in evals}):
-            pts = sorted((r["step"], 100 * r["success_rate"]) for r in evals if r["seed"] == s)
-            ax.plot(*zip(*pts, strict=True), marker="o", label=f"seed {s}")
-        if final:
-            for i, rate in enumerate(final["success_rate_per_seed"]):
-                ax.scatter(
-                    [final["checkpoint_step"]],
-                    [100 * rate],
-                    marker="*",
-                    s=80,
-                    zorder=3,
-                    label="final" if i == 0 else None,
-                )
-        ax.set_xlabel("training step")
-        ax.set_ylabel("success rate (%)")
-        ax.set_ylim(-2, 102)
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(out / "success.png", dpi=120)
-        plt.close(fig)
-        written.append(out / "success.png")
-    return written
-
-
-def _heat(x: np.ndarray) -> np.ndarray:
-    """(H, W) in any range -> (H, W, 3) uint8 with a perceptual colormap."""
-    import matplotlib
-
-    x = np.asarray(x, np.float64)
-    lo, hi = float(x.min()), float(x.max())
-    x = (x - lo) / (hi - lo) if hi > lo else np.zeros_like(x)
-    return (matplotlib.colormaps["inferno"](x)[..., :3] * 255).astype(np.uint8)
-
-
-def write_video(path: Path, frames: dict, every: int = 3, scale: int = 2) -> Path:
-    """A GIF of evaluation episodes: front camera | side camera | acoustic spatial map (summed
-    over arrays, top-down view of the workspace), one row per episode, at 10 frames/s."""
-    from PIL import Image
-
-    rgb = np.asarray(frames["rgb"])  # (E, T, 2, H, W, 3)
-    smap = np.asarray(frames["spatial_map"])  # (E, T, H, W, N)
-    n_ep, n_t = rgb.shape[:2]
-    images = []
-    for t in range(0, n_t, every):
-        rows = []
-        for e in range(n_ep):
-            # The map's row 0 is the +y edge; flip so +x points up like a top-down view.
-            m = _heat(smap[e, t].sum(-1))
-            rows.append(np.concatenate([rgb[e, t, 0], rgb[e, t, 1], m], axis=1))
-        img = np.concatenate(rows, axis=0)
-        if scale > 1:
-            img = img.repeat(scale, 0).repeat(scale, 1)
-        images.append(Image.fromarray(img))
-    tmp = path.with_name(path.name + ".tmp.gif")
-    images[0].save(tmp, save_all=True, append_images=images[1:], duration=100, loop=0)
-    os.replace(tmp, path)
+    dest = Path(cfg.export_dir) if cfg.export_dir else workspace.run_dir(cfg) / "export"
+    path = convert.export_run(workspace.run_dir(cfg), dest)
+    workspace.console().print(f"[green]exported[/] to {dest}")
     return path
 
 
@@ -397,10 +349,17 @@ def write_video(path: Path, frames: dict, every: int = 3, scale: int = 2) -> Pat
 
 
 def run(cfg: RunConfig) -> dict:
-    """Runs the stage(s) of ``cfg``; returns what they produced."""
+    """Runs the stage(s) of ``cfg``; returns what they produced.
+
+    ``cfg`` is resolved first (``workspace.resolve_stage``; a no-op for a config that already
+    is), so a stage after training runs the run's saved config.
+    """
     import jax
 
-    c = _console()
+    cfg = workspace.resolve_stage(cfg)
+    if cfg.stage == "table":
+        return {"table": stage_table(cfg)}
+    c = workspace.console()
     dev = jax.devices()[0]
     c.print(
         f"[bold]S2A2-JAX[/] stage={cfg.stage} preset={cfg.preset} task={cfg.task} "
@@ -410,32 +369,35 @@ def run(cfg: RunConfig) -> dict:
     out: dict = {}
     t0 = time.perf_counter()
     stage_times = {}
-    if cfg.stage in ("collect", "all"):
-        t = time.perf_counter()
-        out["dataset"] = str(stage_collect(cfg))
-        stage_times["collect"] = time.perf_counter() - t
-    if cfg.stage in ("train", "all"):
-        t = time.perf_counter()
-        result = stage_train(cfg)
-        out["train_steps"] = result.step if result is not None else cfg.steps
-        stage_times["train"] = time.perf_counter() - t
-    if cfg.stage in ("eval", "all"):
-        t = time.perf_counter()
-        out["eval"] = stage_eval(cfg)
-        stage_times["eval"] = time.perf_counter() - t
-    if cfg.stage == "analyze":
-        from s2a2_jax import analyze
+    with CompileStats() as comp:
+        if cfg.stage in ("collect", "all"):
+            t = time.perf_counter()
+            out["dataset"] = str(stage_collect(cfg))
+            stage_times["collect"] = time.perf_counter() - t
+        if cfg.stage in ("train", "all"):
+            t = time.perf_counter()
+            result = stage_train(cfg)
+            out["train_steps"] = result.step if result is not None else cfg.steps
+            stage_times["train"] = time.perf_counter() - t
+        if cfg.stage in ("eval", "all"):
+            t = time.perf_counter()
+            out["eval"] = stage_eval(cfg)
+            stage_times["eval"] = time.perf_counter() - t
+        if cfg.stage == "analyze":
+            from s2a2_jax import analyze
 
-        out["analyze"] = analyze.run(cfg)
-    if cfg.stage == "export":
-        from s2a2_jax.export import convert
-
-        dest = Path(cfg.export_dir) if cfg.export_dir else run_dir(cfg) / "export"
-        out["export"] = str(convert.export_run(run_dir(cfg), dest))
-        c.print(f"[green]exported[/] to {dest}")
+            out["analyze"] = analyze.run(cfg)
+        if cfg.stage == "export":
+            out["export"] = str(stage_export(cfg))
     stage_times["total"] = time.perf_counter() - t0
     out["stage_seconds"] = stage_times
-    c.print("stage wall-clock: " + ", ".join(f"{k} {v:.1f} s" for k, v in stage_times.items()))
+    out["compilation"] = comp.as_dict()
+    c.print(
+        "stage wall-clock: "
+        + ", ".join(f"{k} {v:.1f} s" for k, v in stage_times.items())
+        + f"; XLA compiled {comp.compiles} programs in {comp.compile_seconds:.1f} s, "
+        f"{comp.cache_hits} read from the compilation cache"
+    )
     if cfg.stage in ("train", "eval", "all"):
-        _write_json(run_dir(cfg) / "summary.json", out)
+        workspace.write_json(workspace.run_dir(cfg) / "summary.json", out)
     return out

@@ -1,6 +1,6 @@
 <!--
   Franka Emika Panda, written for this project from Franka's published kinematics and limits
-  (Craig's modified DH table, joint ranges, joint torques; see DESIGN.md). No files from elsewhere.
+  (Craig's modified DH table, joint ranges, joint torques). No files from elsewhere.
 
   Body frames: body linkI is the DH frame of joint I; its pose in the parent is
   RotX(alpha) * TransX(a) * TransZ(d), i.e. pos = (a, -sin(alpha) d, cos(alpha) d) and

@@ -4,11 +4,12 @@
 checkpoint under ``run_dir/checkpoints`` and exports seed 0 with :func:`export_model`, which
 writes into ``dest``:
 
-* ``model.safetensors``: the weights of :class:`torch_modules.ExportedPolicy` under the twins'
-  names (``model.*``) plus the normalization buffers (``normalizer.*``);
-* ``config.json``: ``{"format", "policy", "config" (the policy config dict), "inputs" (name ->
-  shape at batch 1), "noise" (name -> shape), "output", "audio" (the robot front-end config),
-  "geometry" (microphone layout), "checks" (parity figures measured at export)}``;
+* ``model.safetensors``: the weights of :class:`twins.ExportedPolicy` under the twins' names
+  (``model.*``) plus the normalization buffers (``normalizer.*``);
+* ``config.json``: ``{"format" (:data:`twins.FORMAT`), "policy", "config" (the policy config
+  dict), "inputs" (name -> shape at batch 1), "noise" (name -> shape), "output", "audio" (the
+  robot front-end config), "geometry" (microphone layout), "checks" (parity figures measured
+  at export)}``;
 * ``norm_stats.json``: the normalization statistics (``{key: {mean, std, min, max}}``);
 * ``policy.pt``: a TorchScript program (``torch.jit.trace`` at batch 1) mapping raw observations
   (+ noise) to the unnormalized action chunk; ``torch.jit.load`` needs no project code;
@@ -33,15 +34,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-FORMAT = "s2a2-export-1"
 EXPORTABLE = ("act", "diffusion", "vqbet", "pi0")
 """Policies with a torch twin."""
 
 
-def _tm():
-    from s2a2_jax.export import torch_modules
+def _twins():
+    """The torch twins (imported on first use: importing this module does not import torch)."""
+    from s2a2_jax.export import twins
 
-    return torch_modules
+    return twins
 
 
 # --------------------------------------------------------------------------------------------
@@ -90,7 +91,7 @@ def twin_state_dict(twin, jmodel, resize_mats: dict | None = None) -> dict[str, 
     """Maps the weights of an NNX policy onto its torch twin's names.
 
     Args:
-        twin: the torch twin (``torch_modules.ACT`` / ``DiffusionPolicy``).
+        twin: the torch twin (``twins.ACT``, ``twins.DiffusionPolicy``, ...).
         jmodel: the NNX model it mirrors.
         resize_mats: ``{module path: (resize_y, resize_x)}`` for resizing encoders.
 
@@ -99,17 +100,17 @@ def twin_state_dict(twin, jmodel, resize_mats: dict | None = None) -> dict[str, 
     """
     import torch.nn as tnn
 
-    tm = _tm()
+    tw = _twins()
     out: dict[str, np.ndarray] = {}
     handled: list[str] = []
     for name, mod in twin.named_modules():
         if any(name.startswith(h + ".") for h in handled):
             continue
         pre = f"{name}." if name else ""
-        if isinstance(mod, tm.ConvNorm):
+        if isinstance(mod, tw.ConvNorm):
             out.update({pre + k: v for k, v in _conv_norm(_resolve(jmodel, name)).items()})
             handled.append(name)
-        elif isinstance(mod, tm.Conv1d):
+        elif isinstance(mod, tw.Conv1d):
             j = _resolve(jmodel, name)
             k = _np(j.kernel)  # (k, in, out)
             w = k[::-1].transpose(1, 2, 0) if j.transpose else k.transpose(2, 1, 0)
@@ -133,10 +134,10 @@ def twin_state_dict(twin, jmodel, resize_mats: dict | None = None) -> dict[str, 
         else:
             for pname, _ in mod.named_parameters(recurse=False):
                 out[pre + pname] = _np(getattr(_resolve(jmodel, name), pname))
-            if isinstance(mod, tm.KeypointEncoder | tm.VQBeTKeypointEncoder) and mod.resize:
+            if isinstance(mod, tw.KeypointEncoder) and mod.resize:
                 ry, rx = (resize_mats or {})[name]
                 out[pre + "resize_y"], out[pre + "resize_x"] = ry, rx
-    if isinstance(twin, tm.Pi0):
+    if isinstance(twin, tw.Pi0):
         out["time_emb"] = pi0_time_table(jmodel.cfg)
     want = twin.state_dict()
     extra = [k for k in want if k not in out and k != "coeffs"]
@@ -246,9 +247,9 @@ def jax_reference(cfg, model, obs: dict, key: jax.Array) -> tuple[np.ndarray, di
 
 
 def _config_dict(cfg) -> dict[str, Any]:
-    from s2a2_jax import trainer
+    from s2a2_jax import train
 
-    return trainer.config_to_dict(cfg)
+    return train.config_to_dict(cfg)
 
 
 def _audio_config(cfg) -> tuple[dict, dict]:
@@ -278,10 +279,10 @@ def build_program(cfg, model):
     """The torch :class:`ExportedPolicy` of an NNX policy, weights loaded, in eval mode."""
     import torch
 
-    tm = _tm()
+    tw = _twins()
     cdict = _config_dict(cfg)
     stats = cfg.norm_stats.to_dict() if cfg.norm_stats is not None else None
-    prog = tm.ExportedPolicy(cdict, stats)
+    prog = tw.ExportedPolicy(cdict, stats)
     sd = twin_state_dict(prog.model, model, resize_matrices(cfg))
     with warnings.catch_warnings():  # read-only views of JAX arrays; load_state_dict copies
         warnings.simplefilter("ignore", UserWarning)
@@ -298,9 +299,9 @@ def example_inputs(cfg, batch_size: int = 1, seed: int = 0):
 def _torch_inputs(cfg, obs: dict, noise: dict):
     import torch
 
-    tm = _tm()
-    keys = [k for k in tm.OBS_KEY_ORDER if k in cfg.obs_keys]
-    names = list(tm.noise_shapes(_config_dict(cfg), 1))
+    tw = _twins()
+    keys = [k for k in tw.OBS_KEY_ORDER if k in cfg.obs_keys]
+    names = list(tw.noise_shapes(_config_dict(cfg), 1))
     return tuple(torch.from_numpy(np.asarray(obs[k], np.float32)) for k in keys) + tuple(
         torch.from_numpy(np.asarray(noise[n], np.float32)) for n in names
     )
@@ -334,7 +335,7 @@ def export_model(
 
     if cfg.name not in EXPORTABLE:
         raise ValueError(f"cannot export policy {cfg.name!r}: exportable {list(EXPORTABLE)}")
-    tm = _tm()
+    tw = _twins()
     dest = Path(dest)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=dest.parent))
@@ -343,8 +344,8 @@ def export_model(
     obs = example_inputs(cfg, 1)
     noise = jax_noise(cfg, 1, jax.random.key(1))
     inputs = _torch_inputs(cfg, obs, noise)
-    keys = [k for k in tm.OBS_KEY_ORDER if k in cfg.obs_keys]
-    noise_names = list(tm.noise_shapes(cdict, 1))
+    keys = [k for k in tw.OBS_KEY_ORDER if k in cfg.obs_keys]
+    noise_names = list(tw.noise_shapes(cdict, 1))
     checks: dict[str, Any] = {}
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -373,16 +374,16 @@ def export_model(
 
 def export_meta(cfg, *, onnx: dict | None = None, checks: dict | None = None) -> dict[str, Any]:
     """The ``config.json`` content of a policy config (see the module docstring), batch 1."""
-    tm = _tm()
+    tw = _twins()
     cdict = _config_dict(cfg)
     shapes = cfg.obs_shapes(1)
     audio, geometry = _audio_config(cfg)
     return {
-        "format": FORMAT,
+        "format": tw.FORMAT,
         "policy": cfg.name,
         "config": cdict,
-        "inputs": {k: list(shapes[k]) for k in tm.OBS_KEY_ORDER if k in cfg.obs_keys},
-        "noise": {n: list(s) for n, s in tm.noise_shapes(cdict, 1).items()},
+        "inputs": {k: list(shapes[k]) for k in tw.OBS_KEY_ORDER if k in cfg.obs_keys},
+        "noise": {n: list(s) for n, s in tw.noise_shapes(cdict, 1).items()},
         "output": [1, cfg.horizon, cfg.d_action],
         "batch_size": 1,
         "audio": audio,
@@ -436,16 +437,16 @@ def export_run(
     """Exports seed 0 of the latest checkpoint under ``run_dir/checkpoints`` into ``dest``.
 
     A checkpoint whose stored config lacks fields added later gets their defaults (as
-    ``trainer.config_from_dict`` does); ``onnx`` and ``check`` are passed to :func:`export_model`.
+    ``train.config_from_dict`` does); ``onnx`` and ``check`` are passed to :func:`export_model`.
 
     Raises:
         FileNotFoundError: no checkpoint there.
         ValueError: the checkpoint's policy has no torch twin (names the exportable ones).
     """
-    from s2a2_jax import trainer
+    from s2a2_jax import train
 
     run_dir = Path(run_dir)
-    ckpt = trainer.load_checkpoint(
+    ckpt = train.load_checkpoint(
         run_dir / "checkpoints" if (run_dir / "checkpoints").is_dir() else run_dir
     )
     name = ckpt.config.get("policy")
@@ -455,7 +456,7 @@ def export_run(
             f"policies are {list(EXPORTABLE)}"
         )
     try:
-        cfg = trainer.config_from_dict(ckpt.config)
+        cfg = train.config_from_dict(ckpt.config)
     except (TypeError, ValueError) as e:
         raise ValueError(
             f"the checkpoint's stored config does not match a {name!r} config of this version "
@@ -464,7 +465,7 @@ def export_run(
     if cfg.norm_stats is None and ckpt.norm_stats is not None:
         cfg = cfg.with_norm_stats(ckpt.norm_stats)
     _check_weights(cfg, ckpt.model_state["params"], name)
-    model = trainer.restore_model(ckpt, seed_index=0, cfg=cfg)
+    model = train.restore_model(ckpt, seed_index=0, cfg=cfg)
     return export_model(cfg, model, dest, onnx=onnx, check=check)
 
 

@@ -21,10 +21,10 @@ paper updates audio at 10 Hz while acting at 30 Hz). Precomputed ``"spatial_map"
 Execution follows the policy: ACT with temporal ensembling predicts a chunk at every call, the
 others plan a chunk and execute ``n_action_steps`` of it (starting at ``exec_start``).
 
-CPU latency (measured on a shared 2-core machine, see ``benchmarks/export_latency.py``): torch's
-OpenMP threads busy-wait at every operator's barrier by default; when a core is busy (the robot's
-other processes, the JAX front-end's threads) the waiting thread burns its time slice and the
-policy ran ~10x slower (3 s instead of 0.3 s for ACT). Importing this module therefore sets
+CPU latency (``benchmarks/export_latency.py`` measures it): torch's OpenMP threads busy-wait at
+every operator's barrier by default; when a core is busy (the robot's other processes, the JAX
+front-end's threads) the waiting thread burns its time slice and the policy runs several times
+slower. Importing this module therefore sets
 ``OMP_WAIT_POLICY=PASSIVE`` unless already set, which only takes effect when torch is imported
 *after* it (import the runner first, or export the variable in the robot's shell). On the CPU,
 ``from_exported`` also freezes the program and applies ``torch.jit.optimize_for_inference``
@@ -44,7 +44,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from s2a2_jax.export import torch_modules as tm
+from policies import compat  # noqa: E402 - stdlib only (no jax)
+from s2a2_jax.export import twins as tw  # noqa: E402
 
 ACOUSTIC_KEYS = ("spatial_map", "spectrogram")
 
@@ -57,17 +58,17 @@ class S2A2Policy:
     ):
         self.meta = meta
         self.cfg = meta["config"]
-        self.keys = [k for k in tm.OBS_KEY_ORDER if k in tm.obs_keys(self.cfg)]
+        self.keys = [k for k in tw.OBS_KEY_ORDER if k in tw.obs_keys(self.cfg)]
         self.noise_shapes = {k: tuple(v) for k, v in meta["noise"].items()}
         self.device = torch.device(device)
         self.program = program.to(self.device) if hasattr(program, "to") else program
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
-        self.history = tm.ObsHistory(int(self.cfg["n_obs_steps"]))
+        self.history = tw.ObsHistory(int(self.cfg["n_obs_steps"]))
         coeff = self.cfg.get("temporal_ensemble_coeff")
         self.ensembler = None
         if self.cfg["policy"] == "act" and coeff is not None:
-            self.ensembler = tm.TemporalEnsembler(int(self.cfg["horizon"]), float(coeff))
-        self.queue = tm.ActionQueue(int(self.cfg["n_action_steps"]), int(self.cfg["exec_start"]))
+            self.ensembler = tw.TemporalEnsembler(int(self.cfg["horizon"]), float(coeff))
+        self.queue = tw.ActionQueue(int(self.cfg["n_action_steps"]), int(self.cfg["exec_start"]))
         self._frontend = None
         self._fe_state = None
         self._features: dict[str, np.ndarray] = {}
@@ -108,7 +109,7 @@ class S2A2Policy:
             if int(threads) < 1:
                 raise ValueError(f"threads must be >= 1 or None, got {threads}")
             torch.set_num_threads(int(threads))
-        meta = json.loads((d / "config.json").read_text())
+        meta = read_meta(d)
         dev = torch.device(device)
         example = _example_inputs(meta, dev)
         if dev.type == "cpu":
@@ -221,14 +222,52 @@ def _optimized(program, example, tol: float = 1e-4):
     return opt
 
 
-def _trace_on_device(d: Path, meta: dict, device: torch.device, example=None):
-    """The twin rebuilt from ``model.safetensors`` and traced on ``device`` (e.g. cuda)."""
+def read_meta(directory: str | Path) -> dict:
+    """An export folder's ``config.json``, its policy config in the current layout.
+
+    Folders of an earlier readable format load: their config field names are upgraded
+    (``policies.compat``), and :func:`load_twin` upgrades their weight names.
+
+    Raises:
+        ValueError: the folder's format is not readable (names the one found and the one
+            expected).
+    """
+    meta = json.loads((Path(directory) / "config.json").read_text())
+    layout = tw.format_layout(meta.get("format"))
+    meta["config"] = compat.upgrade_config(meta["config"], layout)
+    return meta
+
+
+def load_twin(directory: str | Path, meta: dict | None = None) -> tw.ExportedPolicy:
+    """The :class:`twins.ExportedPolicy` of an export folder rebuilt from ``model.safetensors``
+    (weights of an earlier readable format renamed to the current layout), in eval mode.
+
+    Args:
+        directory: the export folder.
+        meta: its :func:`read_meta` (read when None).
+    """
     from safetensors.torch import load_file
 
+    d = Path(directory)
+    raw = json.loads((d / "config.json").read_text())
+    meta = read_meta(d) if meta is None else meta
+    layout = tw.format_layout(raw.get("format"))
+    policy = str(meta["config"]["policy"])
+    sd = {}
+    for name, value in load_file(str(d / "model.safetensors")).items():
+        head, _, path = name.partition(".")
+        if head == "model":
+            name = ".".join((head, *compat.upgrade_path(policy, path.split("."), layout)))
+        sd[name] = value
     stats = json.loads((d / "norm_stats.json").read_text()) or None
-    prog = tm.ExportedPolicy(meta["config"], stats)
-    prog.load_state_dict(load_file(str(d / "model.safetensors")), strict=True)
-    prog = prog.to(device).eval()
+    prog = tw.ExportedPolicy(meta["config"], stats)
+    prog.load_state_dict(sd, strict=True)
+    return prog.eval()
+
+
+def _trace_on_device(d: Path, meta: dict, device: torch.device, example=None):
+    """The twin rebuilt from ``model.safetensors`` and traced on ``device`` (e.g. cuda)."""
+    prog = load_twin(d, meta).to(device)
     example = _example_inputs(meta, device) if example is None else example
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -79,3 +79,64 @@ def test_music_bad_input():
         music.music_spectrum(X[:7], xy, 16000, 512, 3, [10, 11], az)
     with pytest.raises(ValueError, match="frequency bins"):
         music.music_spectrum(X[:, :200], xy, 16000, 512, 3, [10, 11], az)
+
+
+def _plane_waves(rng, mic_xy, azimuths_rad, n_frames=63):
+    """Noise-free STFT of incoherent far-field plane waves: X_m = sum_s a_m(phi_s) S_s (exact)."""
+    rel = mic_xy - mic_xy.mean(axis=0)
+    w = 2 * np.pi * 16000 * np.arange(257) / 512
+    X = np.zeros((len(mic_xy), 257, n_frames), complex)
+    for phi in azimuths_rad:
+        a = np.exp(1j * w[None, :] * (rel @ [np.cos(phi), np.sin(phi)])[:, None] / 343.0)
+        S = rng.standard_normal((257, n_frames)) + 1j * rng.standard_normal((257, n_frames))
+        X += a[:, :, None] * S[None]
+    return X
+
+
+@pytest.mark.parametrize("frequency_normalization", [False, True])
+def test_music_matches_pyroomacoustics_on_noise_free_plane_waves(rng, frequency_normalization):
+    """Coherent noise-free sources (sharp peaks up to ~1e5) keep 1e-4 parity in float32."""
+    ang = np.arange(8) * 2 * np.pi / 8
+    mic_xy = 0.035 * np.stack([np.cos(ang), np.sin(ang)], -1) + np.array([5.3, 5.0])
+    az = music.default_azimuths(360)
+    bins = music.freq_bins_from_range((1000.0, 6000.0), 16000, 512)
+    # At least 0.3 degrees off the 1-degree grid: peaks 1e3-1e5 times the median. On the grid the
+    # peak is 1 / rounding in any precision; within 0.1 degree float32 eigenvectors limit parity.
+    cases = [[37.3], [120.4], [40.3, 166.3], [40.3, 166.3, 252.6]]
+    peaks = []
+    for deg in cases:
+        X = _plane_waves(rng, mic_xy, np.deg2rad(deg))
+        k = len(deg)
+        ref = _pra_values(mic_xy, X, k, bins, az, frequency_normalization)
+        got = np.asarray(
+            music.music_spectrum(
+                X.astype(np.complex64),
+                mic_xy,
+                16000,
+                512,
+                k,
+                bins,
+                az,
+                frequency_normalization=frequency_normalization,
+            )
+        )
+        assert got.dtype == np.float32
+        np.testing.assert_allclose(got, ref, rtol=1e-4)
+        peaks.append(ref.max() / np.median(ref))
+    assert max(peaks) > 1e3  # the sharp-peak regime the pair form fails in
+
+
+def test_music_pair_form_matches_on_noisy_input(rng):
+    """The cheaper pair form keeps parity where the covariance is well conditioned."""
+    import pyroomacoustics as pra
+
+    mic_xy = rng.uniform(-0.05, 0.05, (8, 2))
+    x = rng.standard_normal((8, 3000))
+    X = np.transpose(pra.transform.stft.analysis(x.T, 512, 256), (2, 1, 0))
+    az = music.default_azimuths(90)
+    bins = np.arange(20, 120)
+    ref = _pra_values(mic_xy, X, 3, bins, az, False)
+    got = music.music_spectrum(X.astype(np.complex64), mic_xy, 16000, 512, 3, bins, az, form="pair")
+    np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-4)
+    with pytest.raises(ValueError, match="form"):
+        music.music_spectrum(X, mic_xy, 16000, 512, 3, bins, az, form="quad")

@@ -77,3 +77,15 @@ def test_nmf_bad_shapes():
         nmf.nmf(np.ones((4, 5)), np.ones((3, 2)), np.ones((2, 5)), 10)
     with pytest.raises(ValueError, match="components"):
         nmf.nmf(np.ones((4, 5)), np.ones((4, 2)), np.ones((3, 5)), 10)
+
+
+def test_nmf_emulated_float32_precision_matches_highest(rng):
+    V = np.abs(rng.standard_normal((2, 40, 30))).astype(np.float32)
+    W0 = np.abs(rng.standard_normal((2, 40, 5))).astype(np.float32)
+    H0 = np.abs(rng.standard_normal((2, 5, 30))).astype(np.float32)
+    ref = nmf.nmf(V, W0, H0, 15, 0.0)
+    got = nmf.nmf(V, W0, H0, 15, 0.0, precision=nmf.matmul_precision("bf16x6"))
+    for a, b in zip(got[:2], ref[:2], strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-6)
+    with pytest.raises(ValueError, match="precision"):
+        nmf.matmul_precision("fp8")

@@ -83,3 +83,14 @@ def test_resize_preserves_constants_and_ramps():
     pos = (np.arange(224) + 0.5) * 63 / 224 - 0.5
     inner = (pos >= 0) & (pos <= 62)
     np.testing.assert_allclose(out[inner], pos[inner], atol=1e-4)
+
+
+def test_kth_largest_matches_top_k(rng):
+    import jax
+
+    x = np.abs(rng.standard_normal((4, 3150))).astype(np.float32)
+    x[0, :2000] = 0.0  # ties at zero
+    x[1] = np.round(x[1], 1)  # many ties
+    for k in (1, 630, 3150):
+        want = np.asarray(jax.lax.top_k(x, k)[0][..., -1])
+        np.testing.assert_array_equal(np.asarray(sp.kth_largest(x, k)), want)

@@ -6,7 +6,7 @@ import pytest
 
 from envs import scene
 
-# Craig's modified DH (a, d, alpha) of joints 1-7 (DESIGN.md), independent of the MJCF.
+# Craig's modified DH (a, d, alpha) of joints 1-7 (Franka's published values), not the MJCF.
 DH = [
     (0.0, 0.333, 0.0),
     (0.0, 0.0, -np.pi / 2),

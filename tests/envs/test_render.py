@@ -6,7 +6,6 @@ must agree too.
 """
 
 import dataclasses
-import importlib
 import os
 import subprocess
 import sys
@@ -18,8 +17,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-# ``envs.render`` is also the name of the package-level function: fetch the module itself.
-R = importlib.import_module("envs.render")
+from envs import camera as R
 
 _TOY_XML = """
 <mujoco>

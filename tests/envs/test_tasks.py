@@ -19,7 +19,7 @@ def test_registry_and_config_errors():
     assert envs.names() == ("localization", "identification", "li", "exploratory")
     with pytest.raises(ValueError, match="did you mean 'localization'"):
         envs.make("locallization")
-    with pytest.raises(ValueError, match="valid tasks"):
+    with pytest.raises(ValueError, match="valid: localization, identification, li, exploratory"):
         envs.make("pick")
     with pytest.raises(ValueError, match="episode_lenght"):
         envs.make("li", episode_lenght=10)
@@ -37,7 +37,7 @@ def test_reset_rules(name):
     import jax
 
     env = envs.make(name)
-    spec = tasks.TASKS[name]
+    spec = tasks.SPECS[name]
     n_obj, n_box = len(spec.objects), len(spec.boxes)
     assert env.action_size == 9 and env.n_objects == n_obj and env.n_boxes == n_box
     assert abs(env.n_substeps * env.sim_dt - 1 / 30) < 1e-9
@@ -136,3 +136,49 @@ def test_random_rollout(name):
     # the robot moved and nothing was placed by chance
     assert np.ptp(traj["obs_state"][0, :, :3], axis=0).max() > 0.01
     assert np.all(m["success"] == 0)
+
+
+def _summary(s):
+    """The fields of ``rollout_one``'s trajectory that this test compares, from a State."""
+    keys = ("obs_state", "ctrl", "object_pos", "done", "error")
+    vals = (s.obs["state"], s.data.ctrl, s.info["object_pos"], s.done, s.metrics["error"])
+    return {k: np.asarray(v) for k, v in zip(keys, vals, strict=True)}
+
+
+@pytest.mark.slow
+def test_step_forms_agree():
+    """``env.step`` with the substeps scanned or unrolled, and the flat rollout (one scan over
+    physics steps, ``Env.scan_steps``), compute the same steps, a bad action included.
+
+    They are different XLA programs, so continuous values may differ by float32 rounding;
+    commands, flags and counters are exact.
+    """
+    import jax
+
+    env = envs.make("localization", sim_dt=1 / 60)  # 2 substeps: a small unrolled program
+    assert env.n_substeps == 2
+    state0 = env.reset(jax.random.PRNGKey(2))
+    rng = np.random.default_rng(0)
+    acts = (np.asarray(scene.HOME_QPOS) + rng.uniform(-0.3, 0.3, (3, 9))).astype(np.float32)
+    acts[2, 4] = np.nan  # the last step is refused: error, physics state kept, step counted
+    scanned = jax.jit(env.step)
+    unrolled = jax.jit(lambda s, a: env.step(s, a, unroll=True))
+    final, traj = tasks.rollout_one(env, state0, acts)
+
+    s_scan = s_unroll = state0
+    for t in range(len(acts)):
+        s_scan, s_unroll = scanned(s_scan, acts[t]), unrolled(s_unroll, acts[t])
+        ref = _summary(s_scan)
+        flat = {k: np.asarray(traj[k][t]) for k in ref}
+        for name, got in (("unrolled", _summary(s_unroll)), ("flat", flat)):
+            msg = f"step {t}: {name} vs scanned"
+            for k in ("obs_state", "object_pos"):
+                np.testing.assert_allclose(got[k], ref[k], rtol=0, atol=1e-6, err_msg=msg)
+            for k in ("ctrl", "done", "error"):
+                np.testing.assert_array_equal(got[k], ref[k], err_msg=msg)
+        np.testing.assert_allclose(s_unroll.data.qpos, s_scan.data.qpos, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(s_unroll.data.qvel, s_scan.data.qvel, rtol=0, atol=1e-3)
+        assert int(s_unroll.info["step"]) == int(s_scan.info["step"])
+        assert float(s_scan.metrics["error"]) == (t == 2)
+    np.testing.assert_allclose(final.data.qpos, s_scan.data.qpos, rtol=0, atol=1e-6)
+    assert float(final.done) == 1 and int(final.info["step"]) == int(s_scan.info["step"]) == 3

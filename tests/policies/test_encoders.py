@@ -173,3 +173,20 @@ def test_conv_tokens_and_2d_positions():
     ct = E.ConvTokens(8, d, rngs=nnx.Rngs(0))
     tok, p = ct(jnp.ones((2, h, w, 8)))
     assert tok.shape == (2, h * w, d) and p.shape == (h * w, d)
+
+
+def test_keypoint_encoder_resizes_then_encodes():
+    """The shared Diffusion / VQ-BeT encoder: resize (only when the size differs), ResNet trunk,
+    keypoints in [-1, 1], ReLU'd Linear; equal to its parts applied by hand."""
+    enc = E.KeypointEncoder(
+        3, norm="group", width=4, n_keypoints=5, resize_hw=(64, 64), rngs=nnx.Rngs(0)
+    )
+    x = jax.random.uniform(jax.random.key(1), (2, 48, 40, 3))
+    out = np.asarray(enc(x))
+    assert out.shape == (2, 10) and out.min() >= 0.0
+    big = jax.image.resize(x, (2, 64, 64, 3), "bilinear")
+    kp = enc.keypoints(enc.trunk(big))
+    assert np.abs(np.asarray(kp)).max() <= 1.0
+    want = jax.nn.relu(enc.out(kp.reshape(2, -1)))
+    np.testing.assert_allclose(out, np.asarray(want), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(enc(big)), out, atol=1e-6)  # already at resize_hw

@@ -10,13 +10,12 @@ from flax import nnx
 import policies
 from policies import base
 from policies.pi0 import (
-    RMSNorm,
-    apply_rope,
     euler_integrate,
     flow_matching_targets,
     make_attn_mask,
     sample_flow_time,
 )
+from policies.pi0_blocks import RMSNorm, apply_rope
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,8 @@ import pytest
 from flax import nnx
 
 import policies
-from policies.vqbet import ResidualVQVAE, focal_loss, residual_quantize
+from policies.rvq import ResidualVQVAE, residual_quantize
+from policies.vqbet import focal_loss
 
 
 def test_focal_loss_matches_formula(rng):

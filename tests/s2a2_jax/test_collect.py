@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import envs
-from s2a2_jax import data
+from s2a2_jax import collect, data
 
 SIZE = 16
 STEPS = 360
@@ -18,7 +18,7 @@ PHYSICS = {"iterations": 30, "ls_iterations": 20}
 
 
 def _collect(root, n_episodes):
-    data.collect(
+    collect.collect(
         "localization",
         n_episodes,
         7,

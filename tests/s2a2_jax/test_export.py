@@ -31,7 +31,7 @@ pytest.importorskip("safetensors")
 torch.set_num_threads(1)
 
 from s2a2_jax.export import convert  # noqa: E402
-from s2a2_jax.export import torch_modules as tm  # noqa: E402
+from s2a2_jax.export import twins as tw  # noqa: E402
 
 TOL = 1e-4
 CASES = {  # name: (policy, condition, overrides) on the ci preset ("preset" overrides it)
@@ -142,14 +142,47 @@ def test_export_files_and_safetensors_round_trip(exported):
     e = exported["diffusion-s2a2"]
     meta = json.loads((e["dest"] / "config.json").read_text())
     assert meta["policy"] == "diffusion" and meta["config"]["condition"] == "s2a2"
+    assert meta["format"] == tw.FORMAT
     assert meta["noise"]["step_noise"][0] == e["cfg"].num_train_timesteps
     stats = json.loads((e["dest"] / "norm_stats.json").read_text())
     assert set(stats) == {"rgb", "spatial_map", "spectrogram", "state", "actions"}
     # Rebuild the twin from the files alone and compare with the JAX reference.
-    prog = tm.ExportedPolicy(meta["config"], stats)
+    prog = tw.ExportedPolicy(meta["config"], stats)
     prog.load_state_dict(load_file(e["dest"] / "model.safetensors"), strict=True)
     out = convert.torch_actions(prog.eval(), e["cfg"], e["obs"], e["noise"])
     np.testing.assert_allclose(out, e["ref"], atol=TOL, rtol=0)
+
+
+def test_runner_reads_format_1_and_rejects_unknown_formats(exported, tmp_path):
+    """An export folder of format 1 (policy layout 1: Diffusion Policy's ``backbone_*`` config
+    fields and ``backbone`` / ``kp`` weight names) loads and its rebuilt twin reproduces JAX; an
+    unknown format fails naming the format found and the one expected."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    from s2a2_jax.export import runner
+
+    e = exported["diffusion-s2a2"]
+    old = tmp_path / "v1"
+    shutil.copytree(e["dest"], old)
+    meta = json.loads((old / "config.json").read_text())
+    c = meta["config"]
+    c["backbone_width"], c["backbone_norm"] = c.pop("resnet_width"), c.pop("resnet_norm")
+    meta["format"] = "s2a2-export-1"
+    (old / "config.json").write_text(json.dumps(meta))
+    v1_name = lambda k: k.replace(".trunk.", ".backbone.").replace(".keypoints.", ".kp.")
+    sd = {v1_name(k): v for k, v in load_file(old / "model.safetensors").items()}
+    assert any(".backbone." in k for k in sd) and any(".kp." in k for k in sd)
+    save_file(sd, old / "model.safetensors")
+    out = convert.torch_actions(runner.load_twin(old), e["cfg"], e["obs"], e["noise"])
+    np.testing.assert_allclose(out, e["ref"], atol=TOL, rtol=0)
+    pol = runner.S2A2Policy.from_exported(old, optimize=False, warmup=False)
+    assert pol.cfg["resnet_width"] == e["cfg"].resnet_width and "backbone_width" not in pol.cfg
+    meta["format"] = "s2a2-export-9"
+    (old / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=f"'s2a2-export-9' found.*expected '{tw.FORMAT}'"):
+        runner.S2A2Policy.from_exported(old)
 
 
 # ACT only in CI: the TorchScript-to-ONNX exporter takes 2-7 minutes per model on a 2-core runner
@@ -179,12 +212,12 @@ def test_temporal_ensembler_and_queue_match_jax():
     state = base.ensemble_init(
         cfg, {k: np.zeros((2, *s[2:])) for k, s in cfg.obs_shapes(2).items()}
     )
-    ens = tm.TemporalEnsembler(cfg.horizon, 0.3)
+    ens = tw.TemporalEnsembler(cfg.horizon, 0.3)
     for c in chunks:
         state, a_jax = base.ensemble_update(state, jax.numpy.asarray(c), 0.3)
         a_t = ens.update(torch.from_numpy(c)).numpy()
         np.testing.assert_allclose(a_t, np.asarray(a_jax), atol=1e-6)
-    q = tm.ActionQueue(3, 1)
+    q = tw.ActionQueue(3, 1)
     out = []
     for i in range(2):
         q.push(torch.from_numpy(chunks[i]))
@@ -195,19 +228,20 @@ def test_temporal_ensembler_and_queue_match_jax():
 
 def _write_checkpoint(run_dir, cfg, model, drop=(), policy=None):
     """A checkpoint in the trainer's on-disk layout (seed axis of 1), config fields dropped."""
+    import orbax.checkpoint as ocp
     from flax import nnx
 
-    from s2a2_jax import trainer
+    from s2a2_jax.train import checkpoint, configio
 
     _, params, rest = nnx.split(model, nnx.Param, ...)
     add_seed = lambda t: jax.tree.map(lambda x: np.asarray(x)[None], t)
-    cdict = trainer.config_to_dict(cfg)
+    cdict = configio.config_to_dict(cfg)
     for f in drop:
         cdict.pop(f)
     if policy is not None:
         cdict["policy"] = policy
     meta = {
-        "format": trainer.FORMAT,
+        "format": checkpoint.FORMAT,
         "config": cdict,
         "step": 1,
         "phase": 0,
@@ -215,12 +249,11 @@ def _write_checkpoint(run_dir, cfg, model, drop=(), policy=None):
         "rng_keys": [[0, 0]],
         "has_norm_stats": False,
     }
-    ocp = trainer._ocp()
     model_tree = {
         "params": add_seed(nnx.to_pure_dict(params)),
-        "rest": add_seed(trainer._savable(nnx.to_pure_dict(rest))),
+        "rest": add_seed(checkpoint.key_data_tree(nnx.to_pure_dict(rest))),
     }
-    mgr = trainer.checkpoint_manager(run_dir / "checkpoints")
+    mgr = checkpoint.checkpoint_manager(run_dir / "checkpoints")
     items = {
         "model": ocp.args.PyTreeSave(model_tree),
         "opt": ocp.args.PyTreeSave({"x": np.zeros(1)}),
@@ -337,7 +370,7 @@ def test_runner_pi0_action_queue(exported):
         "state": rng.normal(size=(cfg.d_state,)).astype(np.float32),
     }
     gen = torch.Generator().manual_seed(4)
-    noise = torch.randn(tm.noise_shapes(pol.cfg, 1)["noise"], generator=gen).numpy()
+    noise = torch.randn(tw.noise_shapes(pol.cfg, 1)["noise"], generator=gen).numpy()
     acts = [pol.select_action(obs) for _ in range(cfg.n_action_steps + 1)]
     batch = {k: v[None, None] for k, v in obs.items()}
     from flax import nnx
@@ -359,3 +392,19 @@ def test_runner_pi0_action_queue(exported):
     want = ref[cfg.exec_start : cfg.exec_start + cfg.n_action_steps]
     np.testing.assert_allclose(np.stack(acts[:-1]), want, atol=TOL, rtol=0)
     assert np.max(np.abs(acts[-1] - acts[0])) > 1e-3  # a new chunk with new noise
+
+
+@pytest.mark.parametrize(
+    "mod, forbidden",
+    [
+        ("s2a2_jax.export", ("torch", "jax")),
+        ("s2a2_jax.export.twins", ("jax", "flax")),
+        ("s2a2_jax.export.runner", ("jax", "flax")),  # jax only once the audio front-end runs
+        ("s2a2_jax.export.convert", ("torch",)),  # torch on first export
+    ],
+)
+def test_export_import_layering(mod, forbidden):
+    code = f"import sys, {mod}; bad = [m for m in {forbidden!r} if m in sys.modules]; print(bad)"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "[]", f"import {mod} imported {r.stdout}"

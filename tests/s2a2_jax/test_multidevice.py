@@ -1,7 +1,7 @@
 """Data parallelism: training on 4 (forced host) CPU devices matches 1 device.
 
 The subprocess sets ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` before importing JAX,
-trains the tiny policy of test_trainer.py with the same seeds and batches on a 1-device mesh and
+trains the tiny policy of train/tiny_policy.py with the same seeds and batches on 1 device and
 on the 4-device mesh (batch sharded along "data", parameters replicated), and writes both final
 states; this process also reloads the 4-device checkpoint on its single device.
 """
@@ -26,8 +26,8 @@ SCRIPT = textwrap.dedent(
     sys.path.insert(0, {here!r})
     import jax
     import numpy as np
-    from test_trainer import make_batches, tiny_config, leaves
-    from s2a2_jax import trainer as T
+    from tiny_policy import make_batches, tiny_config, leaves
+    from s2a2_jax import train as T
 
     devices = jax.devices()
     assert len(devices) == 4, devices
@@ -39,7 +39,7 @@ SCRIPT = textwrap.dedent(
     four = tr4.fit(list(data), 3)
     for x in jax.tree.leaves(four.state):
         assert x.sharding.is_fully_replicated and len(x.sharding.device_set) == 4
-    b = tr4._device_batch(data[0])
+    b = tr4.device_batch(data[0])
     shard = b["actions"].addressable_shards[0].data.shape
     assert shard[0] == 2 and len(b["actions"].sharding.device_set) == 4, shard
     np.savez({out!r}, *leaves(one.state.params), *leaves(four.state.params))
@@ -58,7 +58,9 @@ def test_four_devices_match_one(tmp_path):
     ).strip()
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    code = SCRIPT.format(here=str(HERE), run=str(run), out=str(out), out_loss=str(out_loss))
+    code = SCRIPT.format(
+        here=str(HERE / "train"), run=str(run), out=str(out), out_loss=str(out_loss)
+    )
     proc = subprocess.run(
         [sys.executable, "-c", code],
         env=env,
@@ -80,7 +82,7 @@ def test_four_devices_match_one(tmp_path):
     np.testing.assert_allclose(losses[0], losses[1], rtol=1e-5)
 
     # the 4-device checkpoint loads on this process's single device
-    from s2a2_jax import trainer as T
+    from s2a2_jax import train as T
 
     ck = T.load_checkpoint(run)
     assert ck.step == 3 and ck.seeds == [0, 1]

@@ -30,22 +30,42 @@ def test_ci_preset_end_to_end(tmp_path):
     assert train.main(args + ["--stage", "train", "--resume", "--steps", "6"]) == 0
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert max(steps) == 6
+    # Evaluating by run name alone (the quick preset's defaults: 64 px, the quick policy) runs
+    # the run's own saved config: 32 px, the ci policy, with the episodes given.
+    out = tmp_path / "runs"
+    args = ["--stage", "eval", "--run-name", run.name, "--out-dir", str(out)]
+    assert train.main(args + ["--eval-episodes", "1", "--video-episodes", "0"]) == 0
+    ev = json.loads((run / "eval.json").read_text())
+    assert (ev["task"], ev["policy"], ev["condition"]) == ("localization", "act", "s2a2")
+    assert ev["image_size"] == 32 and ev["episodes_per_seed"] == 1 and ev["checkpoint_step"] == 6
+    with pytest.raises(SystemExit):
+        train.main(args + ["--image-size", "64"])
+
+
+def _err(capsys) -> str:
+    """stderr with tyro's box drawing and line wrapping removed."""
+    err = capsys.readouterr().err
+    return " ".join(err.replace("│", " ").split())
 
 
 def test_bad_flags_fail_with_choices(capsys):
     with pytest.raises(SystemExit):
         train.parse(["--task", "localisation"])
-    err = capsys.readouterr().err
-    assert "Did you mean 'localization'" in err and "identification" in err
+    err = _err(capsys)
+    assert "did you mean 'localization'" in err and "identification" in err
     with pytest.raises(SystemExit):
         train.parse(["--preset", "papr"])
-    assert "Did you mean 'paper'" in capsys.readouterr().err
+    assert "did you mean 'paper'" in _err(capsys)
     with pytest.raises(SystemExit):
         train.parse(["--polcy", "act"])
-    assert "Did you mean --policy" in capsys.readouterr().err
+    err = _err(capsys)
+    assert "Perhaps you meant: --policy" in err
     with pytest.raises(SystemExit):
         train.parse(["--audio-rate-hz", "7"])
-    assert "must divide" in capsys.readouterr().err
+    assert "must divide" in _err(capsys)
+    with pytest.raises(SystemExit):
+        train.parse(["--policy", "diffusion", "--model.dim-model", "8"])
+    assert "'dim_model'" in _err(capsys)
 
 
 def test_presets_and_overrides():
@@ -54,6 +74,64 @@ def test_presets_and_overrides():
     cfg = train.parse(["--preset", "paper", "--steps", "10"])
     assert cfg.steps == 10 and cfg.episodes == 100
     assert train.parse([]).preset == "quick"
+    cfg = train.parse(["--preset", "paper", "--policy", "diffusion", "--batch-size", "4"])
+    assert (cfg.batch_size, cfg.steps) == (4, 100_000)
+    # Nested groups reach the policy's config and the audio front-end.
+    cfg = train.parse(
+        ["--model.horizon", "16", "--audio.map-variant", "E", "--audio.n-arrays", "2"]
+    )
+    pcfg = cfg.policy_config()
+    assert pcfg.horizon == 16 and pcfg.n_map_channels == 3 and cfg.audio.n_arrays == 2
+    assert train.parse(["--audio.n-arrays", "2"]).policy_config().n_map_channels == 2
+
+
+def _saved_run(tmp_path, **given):
+    from s2a2_jax import workspace
+    from s2a2_jax.config import RunConfig
+
+    cfg = RunConfig(preset="ci", out_dir=str(tmp_path), run_name="X", **given).resolve()
+    workspace.save_run_config(cfg)
+    return cfg
+
+
+def test_stages_after_training_read_the_saved_config(tmp_path, capsys):
+    saved = _saved_run(tmp_path, task="li", policy="diffusion", condition="wo_spec", seed=3)
+    base = ["--run-name", "X", "--out-dir", str(tmp_path)]
+    for stage in ("eval", "analyze", "export"):
+        cfg = train.parse(["--stage", stage, *base])
+        assert cfg.stage == stage
+        assert cfg.task == "li" and cfg.policy == "diffusion" and cfg.condition == "wo_spec"
+        assert (cfg.image_size, cfg.policy_preset, cfg.seed) == (32, "ci", 3)
+        assert cfg.model == saved.model and cfg.audio == saved.audio
+    # Safe flags override; the same values as the run's are accepted.
+    cfg = train.parse(["--stage", "eval", *base, "--eval-episodes", "7", "--task", "li"])
+    assert cfg.eval_episodes == 7 and cfg.video_episodes == saved.video_episodes
+    # A flag that contradicts the run names both values.
+    with pytest.raises(SystemExit):
+        train.parse(["--stage", "eval", *base, "--task", "localization", "--model.horizon", "3"])
+    err = _err(capsys)
+    assert "--task 'localization' (the run has 'li')" in err
+    assert f"--model.horizon 3 (the run has {saved.model.horizon})" in err
+    with pytest.raises(SystemExit):
+        train.parse(["--stage", "eval", "--run-name", "nope", "--out-dir", str(tmp_path)])
+    assert "run_config.json not found" in _err(capsys)
+
+
+def test_saved_config_round_trips_and_reads_old_runs(tmp_path):
+    import dataclasses
+
+    from s2a2_jax import workspace
+    from s2a2_jax.config import RunConfig
+
+    saved = _saved_run(tmp_path, policy="vqbet", audio_rate_hz=5)
+    back = workspace.load_run_config(tmp_path / "X")
+    assert back == saved
+    # A run saved before the nested groups (flat fields only) still loads.
+    old = {k: v for k, v in dataclasses.asdict(saved).items() if k not in ("audio", "model")}
+    again = RunConfig.from_dict(old).resolve()
+    assert again.audio == saved.audio and again.model == saved.model
+    with pytest.raises(ValueError, match="did you mean 'steps'"):
+        RunConfig.from_dict(dict(old, stesp=3))
 
 
 def test_help_documents_every_flag():

@@ -1,0 +1,378 @@
+"""Demonstration collection: the scripted expert playing through the full pipeline, its
+successful episodes stored in the dataset format of :mod:`s2a2_jax.data`.
+
+Collection resumes: episode ``i`` always uses ``fold_in(key, i)``; ``dataset.json`` records how many
+attempts are done, and an episode folder without its record (killed between rename and record) is
+discarded, its attempt replayed.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from envs import expert
+from s2a2_jax.data import (
+    STEP_FIELDS,
+    DatasetError,
+    atomic_json,
+    compute_stats,
+    quantize_frames,
+    save_stats,
+    write_episode,
+)
+from s2a2_jax.data.schema import (
+    EPISODES_DIR,
+    META_FILE,
+    check_settings,
+    episode_name,
+    episode_record,
+    new_meta,
+    read_meta,
+)
+from s2a2_jax.pipeline import ObsConfig, Pipeline
+
+
+def collect(
+    task: str,
+    n_episodes: int,
+    key: jax.Array | int,
+    out_dir: str | os.PathLike,
+    *,
+    image_size: int = 224,
+    episode_steps: int = 700,
+    batch: int = 64,
+    audio_rate_hz: int = 10,
+    seed: int | None = None,
+    env_overrides: dict | None = None,
+    progress: bool = True,
+    max_attempts: int | None = None,
+    segment_steps: int | None = None,
+) -> Path:
+    """Collects ``n_episodes`` successful expert demonstrations of ``task`` into ``out_dir``.
+
+    The scripted expert (``envs.expert``) plans with privileged truth and acts on the environment
+    inside the full :class:`~s2a2_jax.pipeline.Pipeline` (physics, both cameras, room acoustics,
+    front-end). Episodes are played in jitted segments of ``segment_steps`` control steps (a
+    ``lax.scan``; maps quantized on the device), so an episode stops being simulated soon after
+    it ends and the host never holds more than the running episodes. On an accelerator ``batch``
+    episodes run at once (vmapped, one compiled shape); on the CPU one episode runs per call
+    (vmapped MJX is far slower there) and each round plays only the episodes still needed.
+    Stored episodes are written on background threads while the next ones play.
+
+    Only successful episodes are stored (``n_failed`` counts the others); an episode is stored up
+    to the step at which it ended. Resumable: a killed run continues from the attempts recorded
+    in ``dataset.json`` (attempt ``i`` always replays the same episode, and an episode folder
+    without its record is discarded, so nothing is duplicated).
+
+    Args:
+        task: ``envs.names()``.
+        n_episodes: successful episodes wanted in total.
+        key: a ``jax.random`` key or an int seed; attempt ``i`` uses ``fold_in(key, i)``.
+        out_dir: the dataset folder.
+        image_size: stored resolution of cameras, map and spectrogram (px).
+        episode_steps: control steps per attempt (700 in the paper).
+        batch: episodes simulated in parallel (accelerator) or per round (CPU).
+        audio_rate_hz: acoustic update rate.
+        seed: recorded seed (default: the int ``key``, else 0).
+        env_overrides: passed to ``envs.make``.
+        progress: show a progress bar.
+        max_attempts: give up (DatasetError) after this many attempts (default 4 x n_episodes + 2
+            batches).
+        segment_steps: control steps per compiled segment (default: about 32, dividing
+            ``episode_steps`` evenly).
+
+    Returns:
+        The dataset folder.
+
+    Raises:
+        ValueError: a count below 1.
+        DatasetError: the folder holds a dataset of other settings, or too many attempts failed.
+    """
+    if n_episodes < 1 or batch < 1 or episode_steps < 1:
+        raise ValueError(
+            f"n_episodes, batch and episode_steps must be >= 1, got {n_episodes}, {batch}, "
+            f"{episode_steps}"
+        )
+    if segment_steps is not None and segment_steps < 1:
+        raise ValueError(f"segment_steps must be >= 1, got {segment_steps}")
+    if isinstance(key, int):
+        seed = key if seed is None else seed
+        key = jax.random.key(key)
+    seed = 0 if seed is None else int(seed)
+    root = Path(out_dir)
+    meta = _open_or_create(root, task, image_size, seed, audio_rate_hz)
+    max_attempts = max_attempts or 4 * n_episodes + 2 * batch
+    seg = segment_steps or default_segment_steps(episode_steps)
+    cache_key = (task, tuple(sorted((env_overrides or {}).items())), image_size, audio_rate_hz, seg)
+    if cache_key not in _COLLECT_CACHE:
+        _COLLECT_CACHE[cache_key] = _Collector(task, env_overrides, image_size, audio_rate_hz, seg)
+    collector = _COLLECT_CACHE[cache_key]
+    eps_dir = root / EPISODES_DIR
+    if eps_dir.is_dir():
+        # A folder a killed run was writing (.tmp-*), or one renamed into place whose record
+        # never reached dataset.json: the attempt is replayed, so the folder goes.
+        recorded = {episode_name(e["index"]) for e in meta["episodes"]}
+        for d in eps_dir.iterdir():
+            if d.name not in recorded:
+                shutil.rmtree(d) if d.is_dir() else d.unlink()
+    bar = _Bar(progress, f"collect {task}", n_episodes, len(meta["episodes"]))
+    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="s2a2-write")
+    try:
+        while len(meta["episodes"]) < n_episodes:
+            if meta["n_attempts"] >= max_attempts:
+                raise DatasetError(
+                    f"{root}: only {len(meta['episodes'])} of {n_episodes} successful episodes "
+                    f"after {meta['n_attempts']} attempts; the expert fails too often"
+                )
+            first = meta["n_attempts"]
+            needed = n_episodes - len(meta["episodes"])
+            n_play = batch if collector.batched else min(batch, needed, max_attempts - first)
+            idx = jnp.arange(first, first + n_play)
+            keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(idx)
+            written: dict[int, tuple[Any, dict]] = {}
+            for j, ep in collector.play(keys, episode_steps):
+                if not ep["success"]:
+                    meta["n_failed"] += 1
+                    continue
+                index = first + j
+                written[index] = (pool.submit(write_episode, root, index, ep["steps"]), ep)
+                if len(written) <= needed:
+                    bar.advance()
+            # Keep the first ``needed`` successes in attempt order (a batch can hold more).
+            for n_kept, index in enumerate(sorted(written)):
+                future, ep = written[index]
+                path = future.result()
+                if n_kept >= needed:
+                    shutil.rmtree(path)
+                    continue
+                meta["episodes"].append(
+                    episode_record(
+                        index,
+                        ep["length"],
+                        seed,
+                        ep["sound_id"],
+                        ep["source_pos_start"],
+                        _folder_bytes(path),
+                    )
+                )
+            meta["n_attempts"] = first + n_play
+            atomic_json(root / META_FILE, meta)
+    finally:
+        pool.shutdown(wait=True)
+        bar.close()
+    save_stats(root, compute_stats(root, meta["episodes"]))
+    meta["complete"] = True
+    atomic_json(root / META_FILE, meta)
+    return root
+
+
+def default_segment_steps(episode_steps: int, target: int = 32) -> int:
+    """About ``target`` control steps per compiled segment, tiling ``episode_steps`` evenly."""
+    n_seg = -(-episode_steps // target)
+    return -(-episode_steps // n_seg)
+
+
+def _open_or_create(root: Path, task: str, image_size: int, seed: int, audio_rate_hz: int) -> dict:
+    """The record of the dataset in ``root`` to continue, or a new one (``root`` is created)."""
+    meta_path = root / META_FILE
+    if meta_path.is_file():
+        meta = read_meta(meta_path, hint="; delete the folder to start over")
+        check_settings(
+            meta,
+            meta_path,
+            task=task,
+            image_size=image_size,
+            seed=seed,
+            audio_rate_hz=audio_rate_hz,
+        )
+        return meta
+    root.mkdir(parents=True, exist_ok=True)
+    return new_meta(task, image_size, audio_rate_hz, seed)
+
+
+#: Compiled collectors by (task, overrides, size, audio rate, segment), reused across calls.
+_COLLECT_CACHE: dict = {}
+
+
+class _Collector:
+    """The expert playing through the pipeline, compiled once per shape.
+
+    ``play(keys, episode_steps)`` yields ``(j, episode)`` for each key as its episode ends (in
+    any order when batched): ``episode["success"]`` and, for a success, ``length``, ``steps``
+    (the ``STEP_FIELDS`` arrays, truncated to the episode), ``sound_id`` and
+    ``source_pos_start``.
+    """
+
+    def __init__(self, task, env_overrides, image_size, audio_rate_hz, segment_steps, batched=None):
+        # On the CPU, vmapped MJX runs far slower than one environment per call (measured in
+        # benchmarks/env_throughput.py), so episodes are played one at a time there, one jitted
+        # control step per call: a scanned segment (physics substeps unrolled, see
+        # ``ObsConfig.unroll_physics``) runs each step somewhat faster but compiles several
+        # times longer, which pays only over collections of many thousand steps.
+        self.batched = jax.default_backend() != "cpu" if batched is None else bool(batched)
+        env = envs.make(task, **(env_overrides or {}))
+        obs_config = ObsConfig(
+            image_size=image_size,
+            audio_rate_hz=audio_rate_hz,
+            unroll_physics=None if self.batched else False,
+        )
+        pipe = Pipeline(env, obs_config=obs_config)
+        ex = expert.make_expert(env)
+        self.pipeline = pipe
+        self.segment_steps = int(segment_steps) if self.batched else 1
+
+        def init(k):
+            # The expert is seeded as ``envs.expert.rollout`` seeds it, so the episode is the one
+            # ``expert.rollout(env, pipe.env_key(k))`` would play (physics runs once, in the
+            # pipeline).
+            ps = pipe.reset(k)
+            return ps, ex.init(ps.env, jax.random.fold_in(pipe.env_key(k), 1))
+
+        def record(ps, action):
+            o = ps.obs
+            smap, smap_rng = quantize_frames(o["spatial_map"], channels_last=True)
+            spec, spec_rng = quantize_frames(o["spectrogram"], channels_last=False)
+            return {
+                "state": o["state"],
+                "action": action,
+                "source_pos": ps.env.info["source_pos"],
+                "source_active": ps.env.info["source_active"],
+                "rgb": o["rgb"],
+                "spatial_map": smap,
+                "spatial_map_range": smap_rng,
+                "spectrogram": spec,
+                "spectrogram_range": spec_rng,
+                "sound_id": ps.env.info["sound_id"],
+                "success": ps.env.metrics["success"] > 0,
+                "done": ps.env.done > 0,
+            }
+
+        def act(es, env_state):
+            es_new, action = ex.act(es, env_state)
+            live = env_state.done <= 0
+            return jax.tree.map(lambda a, b: jnp.where(live, a, b), es_new, es), action
+
+        def body(carry, _):  # one environment
+            ps, es = carry
+            es_new, action = act(es, ps.env)
+            rec = record(ps, action)
+            ps, _ = pipe.step(ps, action)
+            return (ps, es_new), rec
+
+        def body_batch(carry, _):  # a batch in lock step, time-major records
+            ps, es = carry
+            es_new, action = jax.vmap(act)(es, ps.env)
+            rec = jax.vmap(record)(ps, action)
+            ps, _ = pipe.step_batch(ps, action)
+            return (ps, es_new), rec
+
+        def segment(carry):  # one environment, one control step (a length-1 time axis)
+            carry, rec = body(carry, None)
+            env_state = carry[0].env
+            rec = jax.tree.map(lambda x: x[None], rec)
+            return carry, rec, (env_state.done > 0, env_state.metrics["success"] > 0)
+
+        def segment_batch(carry):
+            carry, rec = jax.lax.scan(body_batch, carry, None, length=self.segment_steps)
+            env_state = carry[0].env
+            rec = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rec)  # (B, S, ...)
+            return carry, rec, (env_state.done > 0, env_state.metrics["success"] > 0)
+
+        if self.batched:
+            self._init = jax.jit(jax.vmap(init))
+            self._segment = jax.jit(segment_batch, donate_argnums=0)
+        else:
+            self._init = jax.jit(init)
+            self._segment = jax.jit(segment)
+
+    def play(self, keys, episode_steps: int):
+        if self.batched:
+            yield from self._play(keys, episode_steps, single=False)
+            return
+        for j in range(keys.shape[0]):
+            for _, ep in self._play(keys[j], episode_steps, single=True):
+                yield j, ep
+
+    def _play(self, keys, episode_steps: int, single: bool):
+        carry = self._init(keys)
+        n = 1 if single else int(keys.shape[0])
+        chunks: list[dict] = []
+        pending = set(range(n))
+        t = 0
+        while pending:
+            carry, rec, fin = self._segment(carry)
+            rec, fin = jax.device_get((rec, fin))
+            if single:
+                rec, fin = jax.tree.map(lambda x: np.asarray(x)[None], (rec, fin))
+            chunks.append(rec)
+            t += self.segment_steps
+            for j in sorted(pending):
+                if fin[0][j] or t >= episode_steps:
+                    pending.discard(j)
+                    yield j, self._episode(chunks, fin, j, episode_steps)
+
+    @staticmethod
+    def _episode(chunks, fin, j, episode_steps):
+        done = np.concatenate([c["done"][j] for c in chunks] + [fin[0][j : j + 1]])
+        success = np.concatenate([c["success"][j] for c in chunks] + [fin[1][j : j + 1]])
+        # Index t of the records is the state after t actions; the last entry is the state
+        # after the final segment. The episode ended at the first done state.
+        ended = np.where(done[: episode_steps + 1])[0]
+        if not len(ended) or not success[ended[0]]:
+            return {"success": False}
+        t_end = int(ended[0])
+        steps = {k: np.concatenate([c[k][j] for c in chunks])[:t_end] for k in STEP_FIELDS}
+        first = chunks[0]
+        return {
+            "success": True,
+            "length": t_end,
+            "steps": steps,
+            "sound_id": int(first["sound_id"][j, 0]),
+            "source_pos_start": np.asarray(first["source_pos"][j, 0]).tolist(),
+        }
+
+
+def _folder_bytes(d: Path) -> int:
+    return int(sum(f.stat().st_size for f in d.iterdir()))
+
+
+class _Bar:
+    """A rich progress bar of collected episodes, or nothing when not ``enabled``."""
+
+    def __init__(self, enabled: bool, title: str, total: int, done: int):
+        self._p = None
+        if enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self._p = Progress(
+                "[progress.description]{task.description}",
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+            )
+            self._p.start()
+            self._t = self._p.add_task(title, total=total, completed=done)
+
+    def advance(self, n: int = 1):
+        if self._p is not None:
+            self._p.advance(self._t, n)
+
+    def close(self):
+        if self._p is not None:
+            self._p.stop()

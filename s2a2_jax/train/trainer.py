@@ -1,0 +1,606 @@
+"""The training loop: :class:`Trainer` (and the one-call :func:`train`) trains one policy config
+for several seeds at once, data-parallel over all devices, with checkpoints and exact resume.
+
+Conventions:
+
+* Several seeds train at once by vmapping the step over a leading seed axis of the state,
+  optimizer state and keys; the batch is sharded over a ``("data",)`` mesh of all devices
+  (parameters replicated; XLA inserts the gradient all-reduce).
+* Multi-seed batches: by default all seeds see the *same* batch each step (one data stream, one
+  host-to-device copy; the seeds differ in initialization and in every random draw of the loss).
+  With ``batch_per_seed=True`` the iterator yields arrays with a leading seed axis
+  ``(S, B, ...)`` and each seed trains on its own data order.
+* Step numbers count completed optimizer steps: checkpoint ``N`` holds the state after ``N``
+  steps, and "step N" in an error message is the N-th step (1-based).
+* Phases (VQ-BeT): ``cfg.phases = ((name, steps), ...)`` run in order, each with a fresh
+  optimizer state (``cfg.optimizer_for(name)``), only ``model.trainable(name)`` updated, and
+  ``model.loss(batch, key, phase=name)``. The phase is stored with each checkpoint; a resume
+  inside or at the end of a phase continues exactly.
+* When the config carries ``norm_stats``, the step normalizes the batch on the device.
+* Starting a fresh run in a folder that holds checkpoints is refused unless ``resume`` or
+  ``overwrite``.
+* No host round trip inside the loop except the metrics fetch every ``log_every`` steps (which
+  also checks the NaN/Inf marker), checkpoint saves and evaluation.
+* Compiled functions are cached per (config, mesh, schedule, seed-count) setup, so a second
+  Trainer of the same setup in one process (a resume, a sweep) does not compile again.
+* Multi-host: set ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID`` (or
+  run under a cluster manager that ``jax.distributed`` detects and set only the address); the
+  Trainer calls ``mesh.init_distributed``, which must come before any other JAX call. Each
+  process then feeds its own ``B / n_processes`` slice of the global batch, and only process 0
+  writes logs. Checkpoints need a folder all processes share.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from s2a2_jax.train import checkpoint as ckpt_lib
+from s2a2_jax.train.configio import config_to_dict
+from s2a2_jax.train.mesh import batch_sharding, init_distributed, make_mesh, replicated, shard_batch
+from s2a2_jax.train.metrics import MetricsLogger, progress_bar
+from s2a2_jax.train.optim import lr_schedule, make_optimizer, masked_optimizer, optimizer_preset
+from s2a2_jax.train.step import (
+    TrainState,
+    abstract_seed_state,
+    make_multi_seed_step,
+    make_train_step,
+    phase_bounds,
+    phases_of,
+    raise_if_nonfinite,
+    seed_keys,
+    unstack_seed,
+)
+from s2a2_jax.train.stream import batch_stream, loader_position
+
+
+class TrainResult(NamedTuple):
+    """What :meth:`Trainer.fit` returns.
+
+    Attributes:
+        state: final :class:`TrainState` with a leading seed axis.
+        opt_state: final optimizer state (seed axis).
+        step: optimizer steps completed.
+        metrics: the last fetched training metrics ``{name: (S,) numpy}``.
+        evals: ``[(step, eval_fn result), ...]``.
+        checkpoints: steps saved by this call.
+    """
+
+    state: TrainState
+    opt_state: Any
+    step: int
+    metrics: dict
+    evals: list
+    checkpoints: list
+
+
+#: Compiled init / optimizer-init / step functions of recent Trainer setups (so a second
+#: Trainer of the same config, seeds count, mesh and schedule does not compile again).
+_JIT_CACHE: dict = {}
+_JIT_CACHE_SIZE = 16
+
+
+@dataclasses.dataclass
+class _Loop:
+    """Everything one :meth:`Trainer.fit` call's loop reads and updates.
+
+    Attributes:
+        num_steps: total optimizer steps of the run.
+        bounds: ``[(start, end), ...]`` global step range of each phase.
+        batches: the batches as given to ``fit`` (asked for its loader position).
+        stream: the endless batch stream, positioned at the start step.
+        mgr: the checkpoint manager, or None (no ``run_dir``).
+        logger: the metrics logger, or None.
+        progress: the progress bar; ``task`` its task id.
+        state, opt_state: the current train and optimizer state (seed axis).
+        step: optimizer steps completed; ``consumed``: batches taken from the stream so far
+            (counted from the run's start, resumed part included).
+        phase: index of the current phase; ``step_fn`` its compiled step.
+        last_ckpt: step of the latest checkpoint on disk, or None.
+        saved, evals: checkpoint steps saved and ``(step, eval result)`` of this call.
+        pending: device metrics of the steps since the last fetch; ``n_log`` their count,
+            ``t_log`` when the last fetch ended; ``t_start`` when the loop started.
+        last_metrics: the last fetched training metrics.
+    """
+
+    num_steps: int
+    bounds: list
+    batches: Any
+    stream: Iterator
+    mgr: Any
+    logger: MetricsLogger | None
+    progress: Any
+    state: TrainState
+    opt_state: Any
+    step: int
+    phase: int
+    step_fn: Callable
+    last_ckpt: int | None
+    consumed: int
+    task: Any = None
+    saved: list = dataclasses.field(default_factory=list)
+    evals: list = dataclasses.field(default_factory=list)
+    pending: list = dataclasses.field(default_factory=list)
+    n_log: int = 0
+    t_log: float = dataclasses.field(default_factory=time.perf_counter)
+    t_start: float = dataclasses.field(default_factory=time.perf_counter)
+    last_metrics: dict = dataclasses.field(default_factory=dict)
+
+
+class Trainer:
+    """Trains one policy config for several seeds at once, data-parallel over devices.
+
+    Args:
+        cfg: a policy config (``create``, ``optimizer``; ``norm_stats`` used when present).
+        seeds: integer seeds trained together (vmapped); the paper runs 3.
+        run_dir: output folder: ``checkpoints/``, ``metrics.jsonl``, ``tb/seed_<s>/``. None
+            writes nothing (no checkpoints, no logs).
+        checkpoint_every: save every this many steps (0: only at the end); the end of the run
+            is always saved.
+        keep_checkpoints: how many of the latest checkpoints to keep.
+        log_every: fetch metrics (and check for NaN/Inf) every this many steps.
+        eval_every: call ``eval_fn`` every this many steps (0: only at the end, if given).
+        eval_fn: ``eval_fn(state, step) -> dict``; ``state`` is the :class:`TrainState` with
+            the seed axis (use :meth:`model` or ``step.unstack_seed``); values may be scalars or
+            length-S sequences (one per seed). Logged with kind ``"eval"``.
+        norm_stats: normalization statistics to store with the checkpoints (any pytree of
+            arrays); default ``cfg.norm_stats.to_dict()`` when the config has them.
+        normalize: normalize batches inside the step with ``cfg.norm_stats``; default: when
+            the config carries stats.
+        batch_per_seed: batches carry a leading seed axis ``(S, B, ...)`` (see module doc).
+        devices: devices of the data mesh (default all); the global batch must divide evenly.
+        lr_scale: multiplier on the preset's learning rates.
+        grad_clip_norm: override of the preset's clip (``-1``: the preset's; None: off).
+        phases: override of the config's phases (see ``step.phases_of``).
+        progress: show a rich progress bar (process 0 only).
+        tensorboard: write TensorBoard event files.
+        overwrite: a fresh (not resumed) run deletes checkpoints already in ``run_dir``
+            instead of refusing to start.
+
+    Raises:
+        ValueError: repeated or no seeds, a negative interval, or ``log_every`` or
+            ``keep_checkpoints`` below 1.
+    """
+
+    def __init__(
+        self,
+        cfg: Any,
+        *,
+        seeds: Sequence[int] = (0,),
+        run_dir: str | Path | None = None,
+        checkpoint_every: int = 1000,
+        keep_checkpoints: int = 3,
+        log_every: int = 50,
+        eval_every: int = 0,
+        eval_fn: Callable[[TrainState, int], Mapping[str, Any]] | None = None,
+        norm_stats: Any = None,
+        normalize: bool | None = None,
+        batch_per_seed: bool = False,
+        devices: Sequence[jax.Device] | None = None,
+        lr_scale: float = 1.0,
+        grad_clip_norm: float | None = -1.0,
+        phases: Sequence[Any] | None = None,
+        progress: bool = True,
+        tensorboard: bool = True,
+        overwrite: bool = False,
+    ):
+        seeds = [int(s) for s in seeds]
+        if not seeds or len(set(seeds)) != len(seeds):
+            raise ValueError(f"seeds must be a non-empty list of distinct integers, got {seeds}")
+        for name, v in (("checkpoint_every", checkpoint_every), ("eval_every", eval_every)):
+            if v < 0:
+                raise ValueError(f"{name} must be >= 0, got {v}")
+        if log_every < 1 or keep_checkpoints < 1:
+            raise ValueError(
+                f"log_every and keep_checkpoints must be >= 1, got {log_every}, {keep_checkpoints}"
+            )
+        init_distributed()
+        self.cfg = cfg
+        self.seeds = seeds
+        self.run_dir = None if run_dir is None else Path(run_dir)
+        self.checkpoint_every = checkpoint_every
+        self.keep_checkpoints = keep_checkpoints
+        self.log_every = log_every
+        self.eval_every = eval_every
+        self.eval_fn = eval_fn
+        if norm_stats is None and getattr(cfg, "norm_stats", None) is not None:
+            norm_stats = cfg.norm_stats.to_dict()
+        self.norm_stats = norm_stats
+        has_stats = getattr(cfg, "norm_stats", None) is not None
+        self.normalize = has_stats if normalize is None else bool(normalize)
+        self.batch_per_seed = batch_per_seed
+        self.mesh = make_mesh(devices)
+        self.lr_scale = lr_scale
+        self.grad_clip_norm = grad_clip_norm
+        self.progress = progress
+        self.tensorboard = tensorboard
+        self.overwrite = overwrite
+        self._repl = replicated(self.mesh)
+        self._batch_sharding = batch_sharding(self.mesh, batch_per_seed)
+        abstract = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
+        self.graphdef, self._abs_params, self._abs_rest = nnx.split(abstract, nnx.Param, ...)
+        self.phases = phases_of(cfg, abstract, phases)
+        self.init_keys, self.train_keys = seed_keys(seeds)
+
+    # ---- setup -----------------------------------------------------------------------------
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.seeds)
+
+    def model(self, state: TrainState, seed_index: int = 0) -> nnx.Module:
+        """The NNX model of one seed of ``state`` (for evaluation)."""
+        one = unstack_seed(state, seed_index) if np.ndim(state.step) else state
+        return nnx.merge(self.graphdef, one.params, one.rest)
+
+    def _phase_optimizer(self, phase_index: int) -> Any:
+        """The optimizer preset (or the config holding it) of phase ``phase_index``."""
+        phase = self.phases[phase_index]
+        return phase.optimizer if phase.optimizer is not None else self.cfg
+
+    def _tx(self, phase_index: int, num_steps: int):
+        """``(optimizer, lr schedule, start step)`` of phase ``phase_index``."""
+        start, end = phase_bounds(self.phases, num_steps)[phase_index]
+        opt = self._phase_optimizer(phase_index)
+        length = max(end - start, 1)
+        tx = make_optimizer(opt, length, lr_scale=self.lr_scale, grad_clip_norm=self.grad_clip_norm)
+        tx = masked_optimizer(tx, self._abs_params, self.phases[phase_index].trainable)
+        return tx, lr_schedule(opt, length, self.lr_scale), start
+
+    def _schedule_key(self, phase_index: int, num_steps: int) -> tuple:
+        """What a phase's compiled step depends on besides the setup: its start step, and its
+        length only where the schedule uses it (``cosine``)."""
+        start, end = phase_bounds(self.phases, num_steps)[phase_index]
+        opt = optimizer_preset(self._phase_optimizer(phase_index))
+        return (phase_index, start, end - start if opt.schedule == "cosine" else None)
+
+    def _cached(self, build: Callable[[], Callable], *parts: Any) -> Callable:
+        """``build()``, cached across Trainers of the same setup under the key ``parts``
+        (built anew when the setup is unhashable)."""
+        key = (
+            type(self.cfg),
+            self.cfg,
+            self.graphdef,
+            tuple(self.mesh.devices.flat),
+            self.normalize,
+            self.batch_per_seed,
+            self.lr_scale,
+            self.grad_clip_norm,
+            self.phases,
+            *parts,
+        )
+        try:
+            hash(key)
+        except TypeError:
+            return build()
+        fn = _JIT_CACHE.get(key)
+        if fn is None:
+            fn = _JIT_CACHE[key] = build()
+            while len(_JIT_CACHE) > _JIT_CACHE_SIZE:
+                _JIT_CACHE.pop(next(iter(_JIT_CACHE)))
+        return fn
+
+    def init(self) -> TrainState:
+        """The step-0 state of every seed (seed axis, replicated over the mesh).
+
+        Single process: each seed's model is created eagerly and the states are stacked (on
+        CPU this costs less than compiling the initializer; the values match ``cfg.create``).
+        Multi-process: one jitted, vmapped initializer with replicated outputs.
+        """
+        cfg = self.cfg
+
+        def one(key):
+            _, params, rest = nnx.split(cfg.create(key), nnx.Param, ...)
+            return TrainState(params, rest, jnp.int32(0), jnp.int32(-1))
+
+        if jax.process_count() == 1:
+            states = [one(k) for k in self.init_keys]
+            stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+            return jax.device_put(stacked, self._repl)
+        build = lambda: jax.jit(jax.vmap(one), out_shardings=self._repl)
+        return self._cached(build, "init")(self.init_keys)
+
+    def init_opt(self, state: TrainState, phase_index: int = 0, num_steps: int = 1):
+        """Fresh optimizer state (seed axis) for phase ``phase_index`` of a ``num_steps`` run."""
+
+        def build():
+            tx, _, _ = self._tx(phase_index, num_steps)
+            return jax.jit(jax.vmap(tx.init), out_shardings=self._repl)
+
+        return self._cached(build, "opt", self._schedule_key(phase_index, num_steps))(state.params)
+
+    def _step_fn(self, phase_index: int, num_steps: int) -> Callable:
+        """The compiled multi-seed step of phase ``phase_index`` (state and optimizer state
+        donated)."""
+
+        def build():
+            tx, sched, start = self._tx(phase_index, num_steps)
+            one = make_train_step(
+                self.graphdef,
+                tx,
+                cfg=self.cfg,
+                schedule=sched,
+                phase=self.phases[phase_index].name if len(self.phases) > 1 else None,
+                phase_start=start,
+                normalize=self.normalize,
+                jit=False,
+            )
+            multi = make_multi_seed_step(
+                one, n_seeds=self.n_seeds, per_seed_batch=self.batch_per_seed
+            )
+            return jax.jit(
+                multi,
+                donate_argnums=(0, 1),
+                in_shardings=(self._repl, self._repl, self._batch_sharding, self._repl),
+                out_shardings=(self._repl, self._repl, self._repl),
+            )
+
+        schedule = self._schedule_key(phase_index, num_steps)
+        return self._cached(build, "step", schedule, self.n_seeds == 1)
+
+    def device_batch(self, batch: Mapping[str, Any]) -> Any:
+        """A host batch sharded over the data mesh as this Trainer's step expects it.
+
+        Raises:
+            ValueError: a leaf without the seed axis (``batch_per_seed``), or a global batch
+                size that does not divide by the number of devices.
+        """
+        return shard_batch(
+            batch, self._batch_sharding, n_seeds=self.n_seeds, per_seed=self.batch_per_seed
+        )
+
+    # ---- checkpoints -----------------------------------------------------------------------
+
+    def _save(self, run: _Loop, data_position: Any) -> None:
+        """Saves the loop's current state as checkpoint ``run.step``."""
+        meta = {
+            "config": config_to_dict(self.cfg),
+            "phase": int(run.phase),
+            "phase_names": [p.name for p in self.phases],
+            "num_steps": int(run.num_steps),
+            "seeds": self.seeds,
+            "rng_keys": np.asarray(jax.random.key_data(self.train_keys)).tolist(),
+            "data_position": data_position,
+            "batch_per_seed": self.batch_per_seed,
+            "lr_scale": self.lr_scale,
+        }
+        ckpt_lib.save_checkpoint(
+            run.mgr,
+            run.step,
+            state=run.state,
+            opt_state=run.opt_state,
+            norm_stats=self.norm_stats,
+            meta=meta,
+        )
+        run.saved.append(run.step)
+        run.last_ckpt = run.step
+
+    def _restore(self, mgr, step: int, num_steps: int) -> tuple[TrainState, Any, dict]:
+        """``(state, opt_state, meta)`` of checkpoint ``step``, checked against this run.
+
+        Raises:
+            ValueError: another format, other seeds or another policy config.
+        """
+        meta = ckpt_lib.read_meta(mgr, step)
+        ckpt_lib.check_resumable(
+            meta,
+            f"{mgr.directory}/{step}",
+            seeds=self.seeds,
+            config=config_to_dict(self.cfg),
+            num_steps=num_steps,
+        )
+        phase = int(meta.get("phase", 0))
+        abstract_state = abstract_seed_state(self._abs_params, self._abs_rest, self.n_seeds)
+        abstract_opt = jax.eval_shape(lambda s: self.init_opt(s, phase, num_steps), abstract_state)
+        state, opt_state = ckpt_lib.restore_train_state(
+            mgr,
+            step,
+            abstract_state=abstract_state,
+            abstract_opt=abstract_opt,
+            sharding=self._repl,
+        )
+        return state, opt_state, meta
+
+    def _open_checkpoints(self, resume: bool):
+        """The run's checkpoint manager (None without ``run_dir``); a fresh run with
+        ``overwrite`` first deletes the old checkpoints."""
+        if self.run_dir is None:
+            return None
+        ckpt_dir = self.run_dir / "checkpoints"
+        if self.overwrite and not resume and ckpt_dir.exists() and jax.process_index() == 0:
+            shutil.rmtree(ckpt_dir)
+        return ckpt_lib.checkpoint_manager(ckpt_dir, keep=self.keep_checkpoints)
+
+    # ---- the loop --------------------------------------------------------------------------
+
+    def fit(
+        self, batches: Iterable[Mapping[str, Any]], num_steps: int, resume: bool = False
+    ) -> TrainResult:
+        """Trains until ``num_steps`` optimizer steps are done.
+
+        Args:
+            batches: batch dicts of host arrays (``{"obs": {...}, "actions",
+                "action_is_pad"}``, leading axis B, or ``(S, B, ...)`` with batch_per_seed),
+                given as a callable ``start_step -> iterator``, a restorable iterable
+                (``state_dict`` / ``load_state_dict``) or any iterable: see
+                :mod:`s2a2_jax.train.stream` for how each resumes.
+            num_steps: total optimizer steps of the run (all phases).
+            resume: continue from the latest checkpoint in ``run_dir`` if there is one.
+
+        Returns:
+            A :class:`TrainResult`.
+
+        Raises:
+            NonFiniteLossError: a loss or gradient norm became NaN/Inf (names the step; the
+                checkpoints written before it are intact and loadable).
+            ValueError: ``num_steps < 1``; a fresh run over existing checkpoints; a checkpoint
+                of another run; bad batches.
+        """
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        mgr = self._open_checkpoints(resume)
+        try:
+            if mgr is not None and mgr.latest_step() is not None and not resume:
+                raise ValueError(
+                    f"{mgr.directory} already holds checkpoints (steps {list(mgr.all_steps())}); "
+                    "pass resume=True to continue that run, overwrite=True to replace it, or "
+                    "use a new run directory"
+                )
+            start, phase, position = 0, 0, None
+            if resume and mgr is not None and mgr.latest_step() is not None:
+                start = mgr.latest_step()
+                state, opt_state, meta = self._restore(mgr, start, num_steps)
+                phase, position = int(meta.get("phase", 0)), meta.get("data_position")
+            else:
+                state = self.init()
+                opt_state = self.init_opt(state, 0, num_steps)
+            logger = None
+            if self.run_dir is not None:
+                logger = MetricsLogger(
+                    self.run_dir,
+                    self.seeds,
+                    self.tensorboard,
+                    resume_step=start if resume else None,
+                )
+            stream = batch_stream(batches, start, position)
+            try:
+                run = _Loop(
+                    num_steps=num_steps,
+                    bounds=phase_bounds(self.phases, num_steps),
+                    batches=batches,
+                    stream=stream,
+                    mgr=mgr,
+                    logger=logger,
+                    progress=progress_bar(self.progress and jax.process_index() == 0),
+                    state=state,
+                    opt_state=opt_state,
+                    step=start,
+                    phase=phase,
+                    step_fn=self._step_fn(phase, num_steps),
+                    last_ckpt=mgr.latest_step() if mgr is not None else None,
+                    consumed=start,
+                )
+                return self._loop(run)
+            finally:
+                stream.close()
+                if logger is not None:
+                    logger.close()
+        finally:
+            if mgr is not None:
+                mgr.wait_until_finished()
+                mgr.close()
+
+    def _loop(self, run: _Loop) -> TrainResult:
+        """Steps ``run`` to ``run.num_steps``: phases, logging, evaluation, checkpoints."""
+        with run.progress:
+            run.task = run.progress.add_task(
+                self.phases[run.phase].name, total=run.num_steps, completed=run.step, info=""
+            )
+            has_next = run.step < run.num_steps
+            next_batch = self.device_batch(next(run.stream)) if has_next else None
+            while run.step < run.num_steps:
+                if run.step >= run.bounds[run.phase][1]:
+                    self._next_phase(run)
+                run.state, run.opt_state, metrics = run.step_fn(
+                    run.state, run.opt_state, next_batch, self.train_keys
+                )
+                run.step += 1
+                run.consumed += 1
+                run.pending.append(metrics)
+                run.n_log += 1
+                step, last = run.step, run.step == run.num_steps
+                due = self.checkpoint_every and step % self.checkpoint_every == 0
+                save_now = run.mgr is not None and (due or last)
+                # The loader position is taken before the prefetch below draws the next batch.
+                position = loader_position(run.batches, run.consumed) if save_now else None
+                # Prefetch: the host loads and transfers the next batch while the step runs.
+                next_batch = None if last else self.device_batch(next(run.stream))
+                if step % self.log_every == 0 or last:
+                    m = self._fetch_metrics(run)
+                    if m is not None:
+                        run.progress.update(run.task, info=f"loss {np.mean(m['loss']):.4g}")
+                run.progress.update(run.task, advance=1)
+                if self.eval_every and step % self.eval_every == 0 and not last:
+                    self._fetch_metrics(run)
+                    self._evaluate(run)
+                if save_now:
+                    self._fetch_metrics(run)
+                    self._check_finite(run)
+                    self._save(run, position)
+            self._fetch_metrics(run)
+            self._check_finite(run)
+            if self.eval_fn is not None and (not run.evals or run.evals[-1][0] != run.step):
+                self._evaluate(run)
+        return TrainResult(
+            run.state, run.opt_state, run.step, run.last_metrics, run.evals, run.saved
+        )
+
+    def _next_phase(self, run: _Loop) -> None:
+        """Moves ``run`` into the phase its step has reached, with a fresh optimizer state."""
+        self._fetch_metrics(run)
+        while run.step >= run.bounds[run.phase][1]:
+            run.phase += 1
+        run.opt_state = self.init_opt(run.state, run.phase, run.num_steps)
+        run.step_fn = self._step_fn(run.phase, run.num_steps)
+        run.progress.update(run.task, description=self.phases[run.phase].name)
+
+    def _check_finite(self, run: _Loop) -> None:
+        directory = run.mgr.directory if run.mgr is not None else None
+        raise_if_nonfinite(run.state.nonfinite_step, self.seeds, run.last_ckpt, directory)
+
+    def _fetch_metrics(self, run: _Loop) -> dict | None:
+        """Fetches the pending step metrics, checks for NaN/Inf and logs their mean (the
+        learning rate of the last step). Returns the metrics, or None when none are pending."""
+        if not run.pending:
+            return None
+        host = jax.device_get(run.pending)
+        self._check_finite(run)
+        dt = time.perf_counter() - run.t_log
+        metrics = {k: np.mean([m[k] for m in host], axis=0) for k in host[-1]}
+        if "lr" in host[-1]:
+            metrics["lr"] = np.asarray(host[-1]["lr"])
+        if run.logger is not None:
+            timing = {
+                "steps_per_s": run.n_log / max(dt, 1e-9),
+                "elapsed_s": time.perf_counter() - run.t_start,
+            }
+            run.logger.log("train", run.step, self.phases[run.phase].name, metrics, timing)
+        run.last_metrics = metrics
+        run.pending, run.t_log, run.n_log = [], time.perf_counter(), 0
+        return metrics
+
+    def _evaluate(self, run: _Loop) -> None:
+        """Runs ``eval_fn`` on the current state, logs and shows its result."""
+        if self.eval_fn is None:
+            return
+        res = dict(self.eval_fn(run.state, run.step))
+        run.evals.append((run.step, res))
+        if run.logger is not None:
+            run.logger.log("eval", run.step, self.phases[run.phase].name, res)
+        shown = {
+            k: np.round(np.asarray(v, np.float64), 4).tolist()
+            for k, v in res.items()
+            if np.size(v) <= 8 and np.issubdtype(np.asarray(v).dtype, np.number)
+        }
+        run.progress.console.log(f"eval @ step {run.step}: {shown}")
+
+
+def train(
+    cfg: Any,
+    batches: Iterable[Mapping[str, Any]],
+    num_steps: int,
+    *,
+    resume: bool = False,
+    **trainer_kwargs,
+) -> TrainResult:
+    """``Trainer(cfg, **trainer_kwargs).fit(batches, num_steps, resume)`` (see :class:`Trainer`)."""
+    return Trainer(cfg, **trainer_kwargs).fit(batches, num_steps, resume=resume)

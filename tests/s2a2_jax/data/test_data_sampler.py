@@ -1,0 +1,75 @@
+"""Windowed sampling: index clamping and padding, batches that match the stored episodes,
+deterministic and prefetched without stalls."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from s2a2_jax import data
+
+
+def test_window_indices_clamp_and_pad():
+    obs, act, pad = data.window_indices(np.array([0, 4]), np.array([5, 5]), 2, 3)
+    np.testing.assert_array_equal(obs, [[0, 0], [3, 4]])
+    np.testing.assert_array_equal(act, [[0, 1, 2], [4, 4, 4]])
+    np.testing.assert_array_equal(pad, [[False] * 3, [False, True, True]])
+    # Diffusion-style chunk starting n_obs - 1 steps before the last observation.
+    _, act, pad = data.window_indices(np.array([0]), np.array([5]), 2, 3, exec_start=1)
+    np.testing.assert_array_equal(act, [[0, 0, 1]])
+    assert not pad.any()
+
+
+def test_sampler_batches_match_episodes_and_are_deterministic(make_dataset):
+    root, eps = make_dataset()
+    ds = data.Dataset(root)
+    s = data.Sampler(ds, ("rgb", "state", "spectrogram"), batch_size=4, n_obs=2, horizon=3, seed=3)
+    b = s.batch(0)
+    assert b["obs"]["rgb"].shape == (4, 2, 2, 8, 8, 3)
+    assert b["obs"]["rgb"].dtype == np.float32 and b["obs"]["rgb"].max() <= 1.0
+    assert b["obs"]["state"].shape == (4, 2, 9)
+    assert b["actions"].shape == (4, 3, 9) and b["action_is_pad"].shape == (4, 3)
+    # Every sampled last observation is a stored state, and its action chunk follows it.
+    for i in range(4):
+        st = b["obs"]["state"][i, -1]
+        where = [
+            (e, int(t))
+            for e, ep in enumerate(eps)
+            for t in np.where(np.all(ep["state"] == st, 1))[0]
+        ]
+        assert len(where) == 1
+        e, t = where[0]
+        n = len(eps[e]["action"])
+        want = eps[e]["action"][np.minimum(np.arange(t, t + 3), n - 1)]
+        np.testing.assert_array_equal(b["actions"][i], want)
+        np.testing.assert_array_equal(b["action_is_pad"][i], np.arange(t, t + 3) >= n)
+        np.testing.assert_array_equal(b["obs"]["state"][i, 0], eps[e]["state"][max(t - 1, 0)])
+    np.testing.assert_array_equal(s.batch(0)["actions"], b["actions"])
+    it = list(s.iterate(0, 5))
+    assert len(it) == 5
+    np.testing.assert_array_equal(it[0]["actions"], b["actions"])
+    np.testing.assert_array_equal(it[4]["actions"], s.batch(4)["actions"])
+    with pytest.raises(ValueError, match="unknown observation keys"):
+        data.Sampler(ds, ("depth",), 1, 1, 1)
+
+
+def test_prefetch_does_not_stall_behind_a_slow_batch(make_dataset):
+    """A slow batch while the other worker races ahead must not block the iterator (it once
+    did: the finished later batches filled the prefetch buffer and the slow one could not be
+    stored)."""
+    root, _ = make_dataset()
+
+    class Slow(data.Sampler):
+        def batch(self, i):
+            if i % 7 == 0:
+                time.sleep(0.3)
+            return {"i": i}
+
+    s = Slow(data.Dataset(root), ("state",), 2, 1, 2, prefetch=1, workers=2)
+    got = []
+    th = threading.Thread(target=lambda: got.extend(b["i"] for b in s.iterate(0, 16)), daemon=True)
+    th.start()
+    th.join(timeout=30)
+    assert not th.is_alive(), f"iterator stalled after {len(got)} batches"
+    assert got == list(range(16))
