@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Every GPU figure the issues ask for, on the offline GPU machine (see README.md here), in parts that
+# Every GPU benchmark figure, on the offline GPU machine (see README.md here), in parts that
 # each fit one 10-minute device call.
 # Usage there (with .whl carried):  bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all]
-#   open:  expert success (issue 6), collection (issue 8), policy steps and export latency
-#   export: select_action latency of the exported torch programs (issue 11)
-#   speed: renderer, front-end, cameras and env throughput (issues 3, 4, 5)
+#   open:  expert success, collection, policy steps and export latency
+#   export: select_action latency of the exported torch programs
+#   speed: renderer, front-end, cameras and env throughput
 # Each benchmark has its own time limit so one slow row cannot eat the others' budget.
 set -uo pipefail
 out="${1:-${OUT:-benchmarks/results}}"
