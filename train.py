@@ -14,6 +14,8 @@ The stages after training (eval, analyze, export) read the run's saved config; o
 ``--eval-episodes``, ``--video-episodes``, ``--export-dir``, ``--out-dir`` and ``--run-name`` may
 be given there. Compiled programs are cached in ``$XDG_CACHE_HOME/s2a2_jax/jax`` (else
 ``~/.cache/s2a2_jax/jax``); ``S2A2_COMPILATION_CACHE=off`` disables it, a path moves it.
+An error of the run (bad input or files, a NaN stop, a full disk) prints one line naming its
+cause and exits with 1; ``--debug`` (or ``S2A2_DEBUG=1``) shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -40,13 +42,55 @@ def parse(argv: list[str] | None = None):
         raise SystemExit(2) from None
 
 
+#: Environment variable that, set to anything but "" or "0", shows the traceback of an error
+#: (as ``--debug`` does) instead of the one-line message.
+DEBUG_ENV = "S2A2_DEBUG"
+#: Errors reported in one line: bad input or files (ValueError: DatasetError, damaged
+#: checkpoints, failed export checks), the file system (OSError: disk full, permissions),
+#: the run (RuntimeError: NaN stop, XLA out of memory), MemoryError. Anything else is a bug
+#: and keeps its traceback.
+REPORTED = (ValueError, OSError, RuntimeError, MemoryError)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Runs the stages; returns the exit code (1 after a reported error, 130 on Ctrl-C).
+
+    ``--debug`` anywhere on the line (or ``S2A2_DEBUG=1``) lets errors raise with their
+    traceback.
+    """
+    import os
+
     from s2a2_jax import run
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    argv = [a for a in argv if a != "--debug"]
     run.enable_compilation_cache()
     cfg = parse(argv)
-    run.run(cfg)
+    try:
+        run.run(cfg)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(
+            "train.py: interrupted (a rerun resumes collection; --resume resumes training)",
+            file=sys.stderr,
+        )
+        return 130
+    except REPORTED as e:
+        if debug:
+            raise
+        print(f"train.py: error: {one_line(e)}", file=sys.stderr)
+        print(f"  (--debug or {DEBUG_ENV}=1 shows the traceback)", file=sys.stderr)
+        return 1
     return 0
+
+
+def one_line(e: BaseException) -> str:
+    """``"<Type>: <first line of the message>"`` of an exception (its cause's when empty)."""
+    msg = str(e).strip() or (str(e.__cause__).strip() if e.__cause__ else "")
+    first = msg.splitlines()[0] if msg else "(no message)"
+    return f"{type(e).__name__}: {first}"
 
 
 if __name__ == "__main__":

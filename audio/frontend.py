@@ -367,8 +367,7 @@ class FrontEnd:
         geo = self.geometry
         n, m = geo.n_arrays, geo.mics_per_array
         lead = window.shape[:-2]
-        # Dead or silent channels stay finite; non-finite samples are zeroed at the boundary.
-        window = jnp.where(jnp.isfinite(window), window, 0.0)
+        window = condition_window(window)
         X = stft_lib.stft(window, cfg.nfft, cfg.hop, cfg.stft_window)  # (..., n*m, F, T)
         X = X.reshape(*lead, n, m, cfg.n_bins, cfg.n_frames)
 
@@ -443,6 +442,35 @@ class FrontEnd:
             "nmf_iter": n_iter,
         }
         return new_state, feats_out
+
+
+#: Windows whose largest |sample| exceeds this are scaled down to it before the STFT: the
+#: second-order statistics (covariances, NMF power spectra) of larger values overflow float32
+#: (input near 1e20 gave NaN features). Pascal-like microphone signals stay orders of magnitude
+#: below it, so real and simulated windows are never rescaled.
+MAX_WINDOW_PEAK = 1e4
+
+
+def condition_window(window):
+    """The front-end's input conditioning, applied to every window before the STFT.
+
+    1. Non-finite samples become 0 (a dead or glitching channel keeps the features finite).
+    2. A window whose peak |sample| exceeds :data:`MAX_WINDOW_PEAK` is scaled to that peak
+       (per window: one factor for all its channels, so relative levels are kept; MUSIC and
+       the map are scale-free, the log spectrogram shifts by a constant).
+    3. Each channel's mean over the window is subtracted: the STFT's zero-padded edges would
+       turn a DC offset into a broadband step at the window's ends.
+
+    Args:
+        window: (..., n_mics, n_samples) float32.
+
+    Returns:
+        The conditioned window, same shape, finite.
+    """
+    window = jnp.where(jnp.isfinite(window), window, 0.0)
+    peak = jnp.max(jnp.abs(window), axis=(-2, -1), keepdims=True)
+    window = window * jnp.where(peak > MAX_WINDOW_PEAK, MAX_WINDOW_PEAK / peak, 1.0)
+    return window - jnp.mean(window, axis=-1, keepdims=True)
 
 
 @functools.lru_cache(maxsize=16)

@@ -26,8 +26,9 @@ class State:
 
     Attributes:
         data: the ``mujoco.mjx.Data`` after the last control step.
-        obs: observation dict; ``obs["state"]`` is (9,) float32: end-effector position (3, m),
-            end-effector quaternion (4, w x y z), finger openings (2, m).
+        obs: observation dict; ``obs["state"]`` is (9,) float32: the 7 arm joint positions (rad)
+            and the 2 finger openings (m), the layout of the action; ``obs["ee_pose"]`` is (7,)
+            float32: end-effector position (3, m) and quaternion (4, w x y z).
         reward: () float32.
         done: () float32, 1.0 once the episode has ended (success, failure, time limit or error).
         metrics: dict of () float32 scalars (``"success"``, ``"error"``, ...).

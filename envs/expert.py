@@ -292,7 +292,7 @@ class Expert:
         return ExpertState(
             phase=jnp.asarray(APPROACH, jnp.int32),
             t=jnp.zeros((), jnp.int32),
-            start_pos=state.obs["state"][:3],
+            start_pos=state.obs["ee_pose"][:3],
             start_yaw=jnp.zeros((), jnp.float32),
             q_ik=q,
             q_cmd=q,
@@ -415,7 +415,7 @@ class Expert:
 
         # Listening (exploratory) and diagnosis.
         heard = es.heard | ((es.phase == SHAKE) & info["source_active"])
-        ee_pos = state.obs["state"][:3]
+        ee_pos = state.obs["ee_pose"][:3]
         obj_pos = info["object_pos"][es.obj]
         held_ok = jnp.linalg.norm(obj_pos - ee_pos) < cfg.hold_tolerance_m
         fingers = state.obs["state"][7:9]

@@ -211,7 +211,7 @@ class S2A2Task(Env):
 
     @property
     def observation_size(self) -> dict[str, tuple[int, ...]]:
-        return {"state": (9,)}
+        return {"state": (9,), "ee_pose": (7,)}
 
     # ------------------------------------------------------------------ helpers
     def _object_pos(self, data) -> jax.Array:
@@ -222,11 +222,16 @@ class S2A2Task(Env):
         return data.xquat[jnp.asarray(self.ids.obj_body)]
 
     def _obs(self, data) -> dict[str, jax.Array]:
+        # The paper's simulated proprioception: the Panda's 9 joint positions (7 arm joints,
+        # rad; 2 finger slides, m), the same layout as the 9-d position command. The
+        # end-effector pose is kept beside it for the expert and diagnostics.
+        qpos = data.qpos[jnp.asarray(self.ids.arm_qpos + self.ids.finger_qpos)]
         ee_pos = data.site_xpos[self.ids.ee_site]
         ee_quat = data.xquat[self.ids.hand_body]  # the ee site is not rotated in the hand
-        fingers = data.qpos[jnp.asarray(self.ids.finger_qpos)]
-        state = jnp.concatenate([ee_pos, ee_quat, fingers]).astype(jnp.float32)
-        return {"state": state}
+        return {
+            "state": qpos.astype(jnp.float32),
+            "ee_pose": jnp.concatenate([ee_pos, ee_quat]).astype(jnp.float32),
+        }
 
     def _sample_layout(self, key) -> jax.Array:
         """(n_objects, 2) start x, y: uniform in the spawn region, pairwise separated."""
@@ -398,6 +403,7 @@ _JIT_CACHE: dict = {}
 def _trajectory(state: State) -> dict[str, jax.Array]:
     return {
         "obs_state": state.obs["state"],
+        "obs_ee_pose": state.obs["ee_pose"],
         "ctrl": state.data.ctrl,
         "object_pos": state.info["object_pos"],
         "source_pos": state.info["source_pos"],

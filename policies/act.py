@@ -296,7 +296,7 @@ class ACT(nnx.Module):
         d = cfg.dim_model
         enc, proj = {}, {}
         for k in cfg.obs_keys:
-            if k == "state":
+            if k in cfg.vector_keys:
                 continue
             norm = cfg.resnet_norm if k == "rgb" else cfg.acoustic_norm
             c_in = modality_channels(k, cfg.n_map_channels)
@@ -304,7 +304,7 @@ class ACT(nnx.Module):
             proj[k] = ConvTokens(enc[k].out_channels, d, rngs=rngs, dtype=dt)
         self.encoders = nnx.Dict(enc)
         self.token_proj = nnx.Dict(proj)
-        self.state_proj = Linear(cfg.d_state, d, rngs=rngs, dtype=dt)
+        self.state_proj = Linear(cfg.state_dim, d, rngs=rngs, dtype=dt)
         self.latent_proj = Linear(cfg.latent_dim, d, rngs=rngs, dtype=dt)
         self.pos_1d = nnx.Param(init_normal(rngs.params(), (2, d)))
         layer = lambda: EncoderLayer(
@@ -322,7 +322,7 @@ class ACT(nnx.Module):
         self.action_head = Linear(d, cfg.d_action, rngs=rngs, dtype=dt)
         if cfg.use_vae:
             self.vae_cls = nnx.Param(init_normal(rngs.params(), (1, d)))
-            self.vae_state_proj = Linear(cfg.d_state, d, rngs=rngs, dtype=dt)
+            self.vae_state_proj = Linear(cfg.state_dim, d, rngs=rngs, dtype=dt)
             self.vae_action_proj = Linear(cfg.d_action, d, rngs=rngs, dtype=dt)
             self.vae_layers = nnx.List([layer() for _ in range(cfg.n_vae_encoder_layers)])
             self.vae_out = Linear(d, 2 * cfg.latent_dim, rngs=rngs, dtype=dt)
@@ -333,7 +333,7 @@ class ACT(nnx.Module):
         """Observation tokens (B, n, D) and their positions (n, D) (without latent/state)."""
         toks, poss = [], []
         for k in self.cfg.obs_keys:
-            if k == "state":
+            if k in self.cfg.vector_keys:
                 continue
             x = as_images(k, obs[k])[:, -1]  # (B, V, H, W, C): current step
             b, v = x.shape[:2]
@@ -367,7 +367,7 @@ class ACT(nnx.Module):
         """Encoder output (B, 2 + n_tokens, D) and normed decoder output (B, horizon, D)."""
         cfg = self.cfg
         dt = cfg.compute_dtype
-        state = obs["state"][:, -1]
+        state = base.state_vector(cfg, obs)[:, -1]
         b = state.shape[0]
         toks, poss = self._tokens(obs)
         x = jnp.concatenate(
@@ -392,7 +392,7 @@ class ACT(nnx.Module):
         actions = batch["actions"].astype(jnp.float32)
         is_pad = batch["action_is_pad"].astype(bool)
         keys = KeySeq(key)
-        state = obs["state"][:, -1]
+        state = base.state_vector(cfg, obs)[:, -1]
         b = state.shape[0]
         if cfg.use_vae:
             mu, logvar = self._vae(state, actions, is_pad, keys)

@@ -12,7 +12,8 @@ Config (a frozen ``dataclasses.dataclass(frozen=True, kw_only=True)`` subclass o
 
 * Fields every policy config has (defaults are the paper's simulation setup):
 
-  - ``condition``: one of :data:`CONDITIONS` (``baseline``, ``s2a2``, ``wo_spec``, ``wo_spat``).
+  - ``condition``: one of :data:`CONDITIONS` (``baseline``, ``s2a2``, ``wo_spec``, ``wo_spat``;
+    the vector-only diagnostics ``oracle``, ``oracle_blind``, ``oracle_heard``, not in the paper).
   - ``preset``: the preset name the config was built from (informational).
   - ``optimizer``: an :class:`OptimizerPreset` (the paper's table: optimizer, learning rate,
     weight decay, schedule, warm-up/decay steps, final LR, batch size, train steps, grad clip,
@@ -120,18 +121,29 @@ from s2a2_jax.vocab import check_choice, unknown
 # Conditions
 # --------------------------------------------------------------------------------------------
 
-OBS_KEY_ORDER = ("rgb", "spatial_map", "spectrogram", "state")
+OBS_KEY_ORDER = ("rgb", "spatial_map", "spectrogram", "state", "objects", "truth", "heard")
 
-#: Paper Sec. 4.1: which observation keys each input condition feeds the policy (conditions in
-#: :data:`s2a2_jax.vocab.CONDITIONS` order).
+#: Which observation keys each input condition feeds the policy, in
+#: :data:`s2a2_jax.vocab.ALL_CONDITIONS` order: the paper's four (Sec. 4.1), then the
+#: vector-only diagnostics of this stack (NOT in the paper; :data:`DIAGNOSTIC_CONDITIONS`):
+#: ``oracle`` sees the state, the object centres and the simulator's acoustic facts;
+#: ``oracle_blind`` the same without the acoustic facts; ``oracle_heard`` the front-end's live
+#: estimate in their place.
 CONDITIONS: dict[str, tuple[str, ...]] = {
     "baseline": ("rgb", "state"),
     "s2a2": ("rgb", "spatial_map", "spectrogram", "state"),
     "wo_spec": ("rgb", "spatial_map", "state"),
     "wo_spat": ("rgb", "spectrogram", "state"),
+    "oracle": ("state", "objects", "truth"),
+    "oracle_blind": ("state", "objects"),
+    "oracle_heard": ("state", "objects", "heard"),
 }
-if tuple(CONDITIONS) != vocab.CONDITIONS:  # one list of conditions: the vocabulary's
-    raise ImportError(f"policies.base.CONDITIONS {list(CONDITIONS)} != {vocab.CONDITIONS}")
+if tuple(CONDITIONS) != vocab.ALL_CONDITIONS:  # one list of conditions: the vocabulary's
+    raise ImportError(f"policies.base.CONDITIONS {list(CONDITIONS)} != {vocab.ALL_CONDITIONS}")
+#: The diagnostic conditions (not in the paper).
+DIAGNOSTIC_CONDITIONS = vocab.DIAGNOSTIC_CONDITIONS
+#: Widths of the vector observation keys besides ``state`` (:data:`s2a2_jax.vocab.VECTOR_DIMS`).
+VECTOR_DIMS = vocab.VECTOR_DIMS
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
@@ -265,6 +277,16 @@ class PolicyConfig:
         return key in self.obs_keys
 
     @property
+    def vector_keys(self) -> tuple[str, ...]:
+        """The condition's vector keys (``state`` first), concatenated by :func:`state_vector`."""
+        return tuple(k for k in self.obs_keys if k == "state" or k in VECTOR_DIMS)
+
+    @property
+    def state_dim(self) -> int:
+        """Width of :func:`state_vector`: ``d_state`` plus the condition's other vectors."""
+        return self.d_state + sum(VECTOR_DIMS[k] for k in self.vector_keys if k != "state")
+
+    @property
     def compute_dtype(self):
         return DTYPES[self.dtype]
 
@@ -276,6 +298,7 @@ class PolicyConfig:
             "spatial_map": (b, t, *self.map_hw, self.n_map_channels),
             "spectrogram": (b, t, *self.spec_hw),
             "state": (b, t, self.d_state),
+            **{k: (b, t, d) for k, d in VECTOR_DIMS.items()},
         }
         return {k: all_shapes[k] for k in self.obs_keys}
 
@@ -292,10 +315,11 @@ class PolicyConfig:
         keys = jax.random.split(key, len(shapes)) if rng is None else [None] * len(shapes)
         obs = {}
         for k, (name, shape) in zip(keys, shapes.items(), strict=True):
+            vec = name == "state" or name in VECTOR_DIMS
             if rng is not None:
-                x = rng.standard_normal(shape) if name == "state" else rng.uniform(size=shape)
+                x = rng.standard_normal(shape) if vec else rng.uniform(size=shape)
                 obs[name] = jnp.asarray(x, jnp.float32)
-            elif name == "state":
+            elif vec:
                 obs[name] = jax.random.normal(k, shape, jnp.float32)
             else:
                 obs[name] = jax.random.uniform(k, shape, jnp.float32)
@@ -376,6 +400,15 @@ class PolicyConfig:
 # --------------------------------------------------------------------------------------------
 
 
+def state_vector(cfg: PolicyConfig, obs: Mapping[str, jax.Array]) -> jax.Array:
+    """The policy's low-dimensional input (..., ``cfg.state_dim``): ``obs["state"]`` followed by
+    the condition's other vector keys (the diagnostic conditions' facts), each normalized."""
+    keys = cfg.vector_keys
+    if len(keys) == 1:
+        return obs["state"]
+    return jnp.concatenate([obs[k].astype(obs["state"].dtype) for k in keys], axis=-1)
+
+
 def split(model: nnx.Module):
     """``(graphdef, params, rest)``: trainable nnx.Param state and everything else."""
     return nnx.split(model, nnx.Param, ...)
@@ -417,6 +450,9 @@ __all__ = [
     # the contract
     "OBS_KEY_ORDER",
     "CONDITIONS",
+    "DIAGNOSTIC_CONDITIONS",
+    "VECTOR_DIMS",
+    "state_vector",
     "DTYPES",
     "check_condition",
     "Buffer",

@@ -2,8 +2,9 @@
 
 Architecture (paper Appendix "Diffusion Policy"; LeRobot's Diffusion where the paper is silent):
 
-* Each visual modality (RGB, shared by the cameras; spatial map; spectrogram) is resized to
-  ``resize_hw`` (84 x 84) and encoded by its own :class:`policies.encoders.KeypointEncoder`:
+* Each visual modality (RGB, shared by the cameras; spatial map; spectrogram) is encoded by its
+  own :class:`policies.encoders.KeypointEncoder`, the camera images resized to ``resize_hw``
+  (84 x 84) first and the acoustic views at their own resolution (224 x 224), as the paper does:
   ResNet-18 (GroupNorm, from scratch), a spatial softmax with ``n_keypoints`` (32) keypoints,
   flattened to 64 values and passed through Linear(64, 64) + ReLU. The features of all
   modalities and the state are concatenated per observation step and flattened over the
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from policies.base import OPTIMIZER_PRESETS, OptimizerPreset, PolicyConfig
+from policies.base import OPTIMIZER_PRESETS, OptimizerPreset, PolicyConfig, state_vector
 from policies.encoders import NORMS, GroupNorm, KeypointEncoder, as_images, modality_channels
 from policies.layers import Linear, init_uniform
 from s2a2_jax.vocab import check_choice, unknown
@@ -338,7 +339,8 @@ class DiffusionConfig(PolicyConfig):
     action_norm: str = "min_max"
     """Action normalization (min/max -> [-1, 1], matching the [-1, 1] sample clip)."""
     resize_hw: tuple[int, int] | None = (84, 84)
-    """Resize every visual input to this (H, W) before its encoder (None: no resize)."""
+    """Resize the camera images to this (H, W) before their encoder (None: no resize); the
+    spatial map and the spectrogram keep their resolution."""
     resnet_width: int = 64
     """ResNet-18 stem width (64 = torchvision; stages are w, 2w, 4w, 8w)."""
     resnet_norm: str = "group"
@@ -457,16 +459,16 @@ class DiffusionPolicy(nnx.Module):
     def __init__(self, cfg: DiffusionConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
         enc = {}
-        feat = cfg.d_state
+        feat = cfg.state_dim
         for k in cfg.obs_keys:
-            if k == "state":
+            if k in cfg.vector_keys:
                 continue
             enc[k] = KeypointEncoder(
                 modality_channels(k, cfg.n_map_channels),
                 norm=cfg.resnet_norm,
                 width=cfg.resnet_width,
                 n_keypoints=cfg.n_keypoints,
-                resize_hw=cfg.resize_hw,
+                resize_hw=cfg.resize_hw if k == "rgb" else None,
                 dtype=cfg.compute_dtype,
                 rngs=rngs,
             )
@@ -488,7 +490,7 @@ class DiffusionPolicy(nnx.Module):
     def global_cond(self, obs, train=False):
         """(B, n_obs_steps * (d_state + features)) conditioning vector."""
         cfg = self.cfg
-        state = obs["state"].astype(jnp.float32)
+        state = state_vector(cfg, obs).astype(jnp.float32)
         b, t = state.shape[:2]
         feats = [state]
         for k in cfg.obs_keys:

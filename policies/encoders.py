@@ -252,15 +252,47 @@ def _torch_names(model: ResNet18):
             yield f"{pre}.downsample.0", f"{pre}.downsample.1", blk.down
 
 
-def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
-    """Reads a torchvision state dict saved as ``.npz`` or ``.safetensors`` (no torch needed).
+class WeightsNotFoundError(FileNotFoundError, ValueError):
+    """A weights file that does not exist (a ``FileNotFoundError`` and a ``ValueError``, so
+    callers reporting bad input in one line catch it with the others)."""
 
-    Convert a ``.pth`` once with torch:
-    ``np.savez(f, **{k: v.numpy() for k, v in torch.load(p).items()})``.
+
+#: File suffixes :func:`load_state_dict` reads.
+WEIGHT_SUFFIXES = (".pth", ".pt", ".npz", ".safetensors")
+
+
+def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
+    """Reads a torchvision state dict: ``.pth`` / ``.pt`` (``torch.save`` of the state dict,
+    read with torch, tensors only), ``.npz`` or ``.safetensors`` (no torch needed). A
+    checkpoint holding the state dict under ``"state_dict"`` or ``"model"`` is unwrapped.
+
+    Raises:
+        WeightsNotFoundError: no file at ``path``.
+        ValueError: another suffix, or a file that holds no mapping of names to arrays.
     """
     path = Path(path)
-    if not path.exists():
-        raise ValueError(f"weights file {str(path)!r} does not exist")
+    if not path.is_file():
+        raise WeightsNotFoundError(
+            f"weights file {str(path)!r} does not exist (expected a torchvision ResNet-18 "
+            f"state dict: {', '.join(WEIGHT_SUFFIXES)})"
+        )
+    if path.suffix in (".pth", ".pt"):
+        try:
+            import torch
+        except ImportError:
+            raise ValueError(
+                f"weights file {str(path)!r}: reading .pth needs torch; convert it once with "
+                "np.savez(f, **{k: v.numpy() for k, v in torch.load(p).items()})"
+            ) from None
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+        for wrapper in ("state_dict", "model"):
+            if isinstance(sd, dict) and isinstance(sd.get(wrapper), dict):
+                sd = sd[wrapper]
+        if not isinstance(sd, dict):
+            raise ValueError(
+                f"weights file {str(path)!r} holds a {type(sd).__name__}, not a state dict"
+            )
+        return {k: v.detach().cpu().numpy() for k, v in sd.items() if hasattr(v, "detach")}
     if path.suffix == ".npz":
         with np.load(path) as f:
             return {k: f[k] for k in f.files}
@@ -268,7 +300,22 @@ def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
         from safetensors.numpy import load_file
 
         return load_file(str(path))
-    raise ValueError(f"weights file {str(path)!r}: expected a .npz or .safetensors file")
+    raise ValueError(f"weights file {str(path)!r}: expected one of {', '.join(WEIGHT_SUFFIXES)}")
+
+
+def torchvision_state_dict(model: ResNet18) -> dict[str, np.ndarray]:
+    """``model``'s weights in torchvision's ResNet-18 naming and layout (OIHW kernels; norm
+    ``weight`` / ``bias`` and, for BatchNorm, ``running_mean`` / ``running_var``): what
+    :func:`load_torchvision_resnet18` reads back (no ``fc.*``)."""
+    out: dict[str, np.ndarray] = {}
+    for conv_name, bn_name, cn in _torch_names(model):
+        out[f"{conv_name}.weight"] = np.asarray(cn.conv.kernel[...]).transpose(3, 2, 0, 1)
+        fields = {"weight": "scale", "bias": "bias"}
+        if not isinstance(cn.bn, GroupNorm):
+            fields.update({"running_mean": "mean", "running_var": "var"})
+        for tk, attr in fields.items():
+            out[f"{bn_name}.{tk}"] = np.asarray(getattr(cn.bn, attr)[...])
+    return out
 
 
 def load_torchvision_resnet18(
@@ -281,34 +328,62 @@ def load_torchvision_resnet18(
 
     Args:
         model: the ResNet18 to fill.
-        state_dict: ``{name: array}`` (numpy or anything np.asarray accepts) or a file path.
-        strict: raise on a missing key (otherwise it is skipped).
+        state_dict: ``{name: array}`` (numpy or anything np.asarray accepts) or a file path
+            (:func:`load_state_dict`).
+        strict: raise on missing keys (otherwise they are skipped).
 
     Returns:
         ``model``.
+
+    Raises:
+        WeightsNotFoundError: a path that does not exist.
+        ValueError: keys missing (all of them named, with the ones found instead) or a kernel
+            of another shape (another ``width``).
     """
+    where = ""
     if isinstance(state_dict, str | Path):
+        where = f"{str(state_dict)!r}: "
         state_dict = load_state_dict(state_dict)
     sd = {k: np.asarray(v, np.float32) for k, v in state_dict.items()}
+    names = list(_torch_names(model))
+    if strict:
+        want = []
+        for conv_name, bn_name, cn in names:
+            want.append(f"{conv_name}.weight")
+            want += [f"{bn_name}.weight", f"{bn_name}.bias"]
+            if not isinstance(cn.bn, GroupNorm):
+                want += [f"{bn_name}.running_mean", f"{bn_name}.running_var"]
+        missing = [k for k in want if k not in sd]
+        if missing:
+            extra = sorted(k for k in sd if k not in want and not k.startswith("fc."))
+            raise ValueError(
+                f"{where}not a torchvision ResNet-18 state dict: {len(missing)} of {len(want)} "
+                f"keys missing ({', '.join(missing[:4])}{', ...' if len(missing) > 4 else ''})"
+                + (
+                    f"; it holds {', '.join(extra[:4])}{', ...' if len(extra) > 4 else ''}"
+                    if extra
+                    else ""
+                )
+            )
 
     def get(k):
-        if k not in sd:
-            if strict:
-                raise ValueError(f"state dict is missing key {k!r}")
-            return None
-        return sd[k]
+        return sd.get(k)
 
-    for conv_name, bn_name, cn in _torch_names(model):
+    for conv_name, bn_name, cn in names:
         w = get(f"{conv_name}.weight")
         if w is not None:
             w = w.transpose(2, 3, 1, 0)
             if w.shape != cn.conv.kernel[...].shape:
-                if conv_name == "conv1":
+                if (
+                    conv_name == "conv1"
+                    and w.shape[:2] == cn.conv.kernel[...].shape[:2]
+                    and (w.shape[3] == cn.conv.kernel[...].shape[3])
+                ):
                     w = None  # different in_channels: keep the random stem
                 else:
                     raise ValueError(
-                        f"{conv_name}.weight has HWIO shape {w.shape}, expected "
-                        f"{cn.conv.kernel[...].shape}"
+                        f"{where}{conv_name}.weight has HWIO shape {w.shape}, the model expects "
+                        f"{cn.conv.kernel[...].shape} (a ResNet-18 of another width?)"
                     )
             if w is not None:
                 cn.conv.kernel[...] = jnp.asarray(w)

@@ -15,7 +15,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from s2a2_jax.vocab import unknown
+from s2a2_jax.vocab import VECTOR_DIMS, unknown
 
 NORM_MODES = ("mean_std", "min_max", "identity")
 #: Added to std (and to max - min) so constant features do not divide by zero.
@@ -69,7 +69,14 @@ class NormStats:
 
 
 # Axis layout of each key: number of trailing channel axes kept in the stats.
-_CHANNEL_AXES = {"rgb": 1, "spatial_map": 1, "spectrogram": 0, "state": 1, "actions": 1}
+_CHANNEL_AXES = {
+    "rgb": 1,
+    "spatial_map": 1,
+    "spectrogram": 0,
+    "state": 1,
+    "actions": 1,
+    **dict.fromkeys(VECTOR_DIMS, 1),
+}
 
 
 def compute_norm_stats(data: Mapping[str, Any], mask: Any = None) -> NormStats:
@@ -105,10 +112,12 @@ def compute_norm_stats(data: Mapping[str, Any], mask: Any = None) -> NormStats:
 
 
 def _mode_for(cfg, key: str) -> str:
-    if key == "state":
+    if key == "state" or key in VECTOR_DIMS:
         return cfg.state_norm
     if key == "actions":
         return cfg.action_norm
+    if key == "spatial_map" and getattr(cfg, "map_norm", None):
+        return cfg.map_norm  # a policy that normalizes the map apart from the images
     return cfg.image_norm
 
 

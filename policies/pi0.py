@@ -163,6 +163,12 @@ class Pi0Config(base.PolicyConfig):
     """Actions executed per inference (paper table: 50)."""
     image_norm: str = "identity"
     """Visual normalization (paper table: identity; the ViT maps [0, 1] to [-1, 1] itself)."""
+    map_norm: str = "mean_std"
+    """Normalization of the spatial map (the camera images and the spectrogram follow
+    ``image_norm``). The simulation map peaks near 0.003 with a spatial contrast of about 5e-4;
+    at that raw scale the first GroupNorm's epsilon (1e-5) drowns the contrast (the encoder's
+    output moves about 10x less between two source positions than for a unit-range map), so the
+    dataset's per-channel mean / std brings it to unit scale ("identity": the raw map)."""
     state_norm: str = "mean_std"
     """State normalization (paper table: mean/std)."""
     action_norm: str = "mean_std"
@@ -212,6 +218,12 @@ class Pi0Config(base.PolicyConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        if self.condition in base.DIAGNOSTIC_CONDITIONS:
+            raise ValueError(
+                f"pi0 attends from the state and actions to a prefix of image / audio tokens; "
+                f"the vector-only diagnostic condition {self.condition!r} has none (valid for "
+                "it: act, diffusion, vqbet)"
+            )
         if self.d_state > self.max_state_dim:
             raise ValueError(f"d_state {self.d_state} exceeds max_state_dim {self.max_state_dim}")
         if self.d_action > self.max_action_dim:
@@ -229,6 +241,7 @@ class Pi0Config(base.PolicyConfig):
         if self.head_dim % 2 or self.expert_width % 2:
             raise ValueError("head_dim and expert_width must be even")
         check_choice("resnet_norm", self.resnet_norm, encoders.NORMS)
+        check_choice("map_norm", self.map_norm, base.NORM_MODES)
         if self.n_inference_steps < 1:
             raise ValueError(f"n_inference_steps must be >= 1, got {self.n_inference_steps}")
 

@@ -185,7 +185,9 @@ class VQBeTConfig(base.PolicyConfig):
     )
     """Optimizer of the VQ-VAE phase (LeRobot's VQ-VAE optimizer; the paper does not say)."""
     phases: tuple[tuple[str, int], ...] = (("vqvae", 20_000), ("policy", 80_000))
-    """Training phases in order, (name, steps): the VQ-VAE alone, then the policy against it."""
+    """Training phases in order, (name, steps): the VQ-VAE alone, then the policy against it.
+    The VQ-VAE phase runs on its own budget: ``train.py`` gives the policy phase the run's
+    ``--steps`` after it (100k / 200k as in the paper; ``s2a2_jax.train.step.run_steps``)."""
     n_obs_steps: int = 5
     """Observation history (paper table: 5)."""
     horizon: int = 15
@@ -194,6 +196,12 @@ class VQBeTConfig(base.PolicyConfig):
     """Actions executed per inference (paper table: 5)."""
     image_norm: str = "identity"
     """Visual normalization (paper table: identity)."""
+    map_norm: str = "mean_std"
+    """Normalization of the spatial map (the camera images and the spectrogram follow
+    ``image_norm``). The simulation map peaks near 0.003 with a spatial contrast of about 5e-4;
+    at that raw scale the first GroupNorm's epsilon (1e-5) drowns the contrast (the encoder's
+    output moves about 5x less between two source positions than for a unit-range map), so the
+    dataset's per-channel mean / std brings it to unit scale ("identity": the raw map)."""
     state_norm: str = "min_max"
     """State normalization (paper table: min/max)."""
     action_norm: str = "min_max"
@@ -257,6 +265,7 @@ class VQBeTConfig(base.PolicyConfig):
                 f"{self.phases}"
             )
         check_choice("resnet_norm", self.resnet_norm, encoders.NORMS)
+        check_choice("map_norm", self.map_norm, base.NORM_MODES)
         if self.gpt_width % self.gpt_heads:
             raise ValueError(f"gpt_width {self.gpt_width} not divisible by {self.gpt_heads} heads")
         if not 0.0 <= self.gpt_dropout < 1.0:
@@ -324,10 +333,12 @@ class VQBeTConfig(base.PolicyConfig):
 
     @property
     def tokens_per_step(self) -> int:
-        """Tokens per observation step: one per camera / acoustic modality, plus the state."""
-        n = 0
+        """Tokens per observation step: one per camera / acoustic modality, plus the state
+        (with the diagnostic conditions' vectors)."""
+        n = 1
         for k in self.obs_keys:
-            n += self.n_cams if k == "rgb" else 1
+            if k not in self.vector_keys:
+                n += self.n_cams if k == "rgb" else 1
         return n
 
     def create(self, key: jax.Array) -> VQBeT:
@@ -349,7 +360,7 @@ class VQBeT(nnx.Module):
         enc = {}
         proj = {}
         for k in cfg.obs_keys:
-            if k == "state":
+            if k in cfg.vector_keys:
                 continue
             c_in = encoders.modality_channels(k, cfg.n_map_channels)
             # VQ-BeT resizes the camera images only.
@@ -364,7 +375,7 @@ class VQBeT(nnx.Module):
             proj[k] = nnx.Linear(2 * cfg.n_keypoints, w, rngs=rngs)
         self.encoders = nnx.Dict(enc)
         self.feature_proj = nnx.Dict(proj)
-        self.state_proj = nnx.Linear(cfg.d_state, w, rngs=rngs)
+        self.state_proj = nnx.Linear(cfg.state_dim, w, rngs=rngs)
         self.query_tokens = nnx.Param(
             jax.random.normal(rngs.params(), (cfg.n_query_tokens, w), f32) * 0.02
         )
@@ -405,10 +416,12 @@ class VQBeT(nnx.Module):
         cfg.validate_obs(obs)
         per_step = []
         for k in cfg.obs_keys:
-            x = obs[k].astype(f32)
-            if k == "state":
-                per_step.append(self.state_proj(x)[:, :, None])
+            if k in cfg.vector_keys:
+                if k == "state":  # one token: the state with the condition's other vectors
+                    x = base.state_vector(cfg, obs).astype(f32)
+                    per_step.append(self.state_proj(x)[:, :, None])
                 continue
+            x = obs[k].astype(f32)
             imgs = encoders.as_images(k, x)  # (B, T, V, H, W, C)
             b, t, v = imgs.shape[:3]
             feats = self.encoders[k](imgs.reshape(b * t * v, *imgs.shape[3:]), train)

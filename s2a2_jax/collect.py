@@ -20,6 +20,7 @@ import numpy as np
 
 import envs
 from envs import expert
+from s2a2_jax import frontend_record
 from s2a2_jax.data import (
     STEP_FIELDS,
     DatasetError,
@@ -29,9 +30,11 @@ from s2a2_jax.data import (
     save_stats,
     write_episode,
 )
+from s2a2_jax.data.format import file_digests, stats_digest
 from s2a2_jax.data.schema import (
     EPISODES_DIR,
     META_FILE,
+    check_seed,
     check_settings,
     episode_name,
     episode_record,
@@ -106,24 +109,31 @@ def collect(
         raise ValueError(f"segment_steps must be >= 1, got {segment_steps}")
     if isinstance(key, int):
         seed = key if seed is None else seed
-        key = jax.random.key(key)
-    seed = 0 if seed is None else int(seed)
+        key = jax.random.key(check_seed(key, "key"))
+    seed = check_seed(0 if seed is None else seed)
     root = Path(out_dir)
     meta = _open_or_create(root, task, image_size, seed, audio_rate_hz)
+    _drop_unrecorded(root, meta)
+    if len(meta["episodes"]) < n_episodes and (meta.get("complete") or "stats_digest" in meta):
+        # Extending a finished dataset: mark it incomplete on disk first, so a run killed
+        # during the extension is never taken for finished with statistics of fewer episodes.
+        meta["complete"] = False
+        meta.pop("stats_digest", None)
+        atomic_json(root / META_FILE, meta)
     max_attempts = max_attempts or 4 * n_episodes + 2 * batch
     seg = segment_steps or default_segment_steps(episode_steps)
     cache_key = (task, tuple(sorted((env_overrides or {}).items())), image_size, audio_rate_hz, seg)
     if cache_key not in _COLLECT_CACHE:
         _COLLECT_CACHE[cache_key] = _Collector(task, env_overrides, image_size, audio_rate_hz, seg)
     collector = _COLLECT_CACHE[cache_key]
-    eps_dir = root / EPISODES_DIR
-    if eps_dir.is_dir():
-        # A folder a killed run was writing (.tmp-*), or one renamed into place whose record
-        # never reached dataset.json: the attempt is replayed, so the folder goes.
-        recorded = {episode_name(e["index"]) for e in meta["episodes"]}
-        for d in eps_dir.iterdir():
-            if d.name not in recorded:
-                shutil.rmtree(d) if d.is_dir() else d.unlink()
+    # What the features are computed with travels with the dataset (and on to the policy).
+    pipe = collector.pipeline
+    meta.setdefault(
+        "frontend",
+        frontend_record.make(
+            pipe.audio_config, pipe.geometry, frontend_record.SIM_SETUP, "collect"
+        ),
+    )
     bar = _Bar(progress, f"collect {task}", n_episodes, len(meta["episodes"]))
     pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="s2a2-write")
     try:
@@ -144,13 +154,13 @@ def collect(
                     meta["n_failed"] += 1
                     continue
                 index = first + j
-                written[index] = (pool.submit(write_episode, root, index, ep["steps"]), ep)
+                written[index] = (pool.submit(_write, root, index, ep["steps"]), ep)
                 if len(written) <= needed:
                     bar.advance()
             # Keep the first ``needed`` successes in attempt order (a batch can hold more).
             for n_kept, index in enumerate(sorted(written)):
                 future, ep = written[index]
-                path = future.result()
+                path, files = future.result()
                 if n_kept >= needed:
                     shutil.rmtree(path)
                     continue
@@ -162,17 +172,58 @@ def collect(
                         ep["sound_id"],
                         ep["source_pos_start"],
                         _folder_bytes(path),
+                        files,
                     )
                 )
+                # Where the looped sound started: with the source track, what re-featurization
+                # (s2a2_jax.featurize) needs to render this episode's audio again.
+                meta["episodes"][-1]["sound_offset"] = ep["sound_offset"]
             meta["n_attempts"] = first + n_play
             atomic_json(root / META_FILE, meta)
     finally:
         pool.shutdown(wait=True)
         bar.close()
+    # Statistics first (atomic rename), then the record naming them, written last: a run
+    # killed in between leaves ``complete`` false and is finished by the next one.
     save_stats(root, compute_stats(root, meta["episodes"]))
+    meta["stats_digest"] = stats_digest(root, meta["episodes"])
     meta["complete"] = True
     atomic_json(root / META_FILE, meta)
     return root
+
+
+def _write(root: Path, index: int, steps: dict) -> tuple[Path, dict]:
+    """Writes one episode folder; returns it and the digests of its files (for its record)."""
+    path = write_episode(root, index, steps)
+    return path, file_digests(path)
+
+
+def _drop_unrecorded(root: Path, meta: dict) -> None:
+    """Deletes what a killed collection left behind, and nothing else: temporary episode
+    folders (``.tmp-NNNNNN``) and episode folders of attempts not yet recorded as done
+    (index >= ``n_attempts``: renamed into place before the record was written; the attempt
+    is replayed). Other entries stay.
+
+    Raises:
+        DatasetError: the record is missing (a new one) while episode folders exist: they are
+            not deleted; restore ``dataset.json`` or use another folder.
+    """
+    eps_dir = root / EPISODES_DIR
+    if not eps_dir.is_dir():
+        return
+    entries = list(eps_dir.iterdir())
+    stored = [d for d in entries if d.is_dir() and d.name.isdigit()]
+    if not (root / META_FILE).is_file() and stored:
+        raise DatasetError(
+            f"{root / META_FILE}: missing, but {eps_dir} holds {len(stored)} episode folders; "
+            "refusing to delete them (restore dataset.json, or collect into another --data-dir)"
+        )
+    recorded = {episode_name(e["index"]) for e in meta["episodes"]}
+    for d in entries:
+        tmp = d.name.startswith(".tmp-") and d.name[5:].isdigit()
+        replayed = d.is_dir() and d.name.isdigit() and int(d.name) >= meta["n_attempts"]
+        if (tmp or replayed) and d.name not in recorded:
+            shutil.rmtree(d) if d.is_dir() else d.unlink()
 
 
 def default_segment_steps(episode_steps: int, target: int = 32) -> int:
@@ -252,6 +303,7 @@ class _Collector:
                 "spectrogram": spec,
                 "spectrogram_range": spec_rng,
                 "sound_id": ps.env.info["sound_id"],
+                "sound_offset": ps.sound_offset,
                 "success": ps.env.metrics["success"] > 0,
                 "done": ps.env.done > 0,
             }
@@ -337,6 +389,7 @@ class _Collector:
             "length": t_end,
             "steps": steps,
             "sound_id": int(first["sound_id"][j, 0]),
+            "sound_offset": int(first["sound_offset"][j, 0]),
             "source_pos_start": np.asarray(first["source_pos"][j, 0]).tolist(),
         }
 

@@ -28,6 +28,8 @@ front-end preset at :meth:`RunConfig.resolve`, so a saved run config holds every
 from __future__ import annotations
 
 import dataclasses
+import math
+from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
 import tyro
@@ -36,6 +38,7 @@ from s2a2_jax import vocab
 from s2a2_jax.config_groups import (
     AudioSettings,
     ModelOverrides,
+    SweepSettings,
     TableSettings,
     choice_arg,
     given,
@@ -52,6 +55,10 @@ RunPreset = Literal["quick", "ci", "paper"]
 #: for tests), ``paper`` (the paper's settings, GPU).
 RUN_PRESETS: tuple[str, ...] = get_args(RunPreset)
 
+#: The largest --image-size (px): the paper uses 224; 512 px already needs several GiB per
+#: stored episode and per batch, larger sizes exhaust memory after minutes of work.
+MAX_IMAGE_SIZE = 512
+
 #: Stages that use a trained run and read its saved config.
 AFTER_TRAIN: tuple[str, ...] = ("eval", "analyze", "export")
 
@@ -59,7 +66,7 @@ AFTER_TRAIN: tuple[str, ...] = ("eval", "analyze", "export")
 #: the run's saved config.
 SAFE_AFTER_TRAIN = frozenset(
     "stage data_dir out_dir run_name resume overwrite eval_episodes video_episodes "
-    "export_dir table".split()
+    "export_dir table sweep".split()
 )
 
 #: Paper (Appendix, simulation setup): demonstrations and training steps per task.
@@ -98,6 +105,8 @@ DEFAULTS: dict[str, Any] = dict(
     keep_checkpoints=3,
     log_every=50,
     video_episodes=2,
+    val_episodes=1,
+    val_every=50,
 )
 
 #: What each run preset changes in :data:`DEFAULTS`.
@@ -115,6 +124,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         checkpoint_every=2,
         log_every=2,
         video_episodes=1,
+        val_every=5,
     ),
     "paper": dict(
         episode_steps=700,
@@ -127,12 +137,19 @@ PRESETS: dict[str, dict[str, Any]] = {
         checkpoint_every=10_000,
         n_seeds=3,
         log_every=100,
+        val_every=1_000,
         video_episodes=4,
     ),
 }
 
 #: ``--preset paper`` fields that follow the task or the policy.
-_PAPER_PER = {"steps": "task", "episodes": "task", "eval_every": "task", "batch_size": "policy"}
+_PAPER_PER = {
+    "steps": "task",
+    "episodes": "task",
+    "eval_every": "task",
+    "batch_size": "policy",
+    "val_episodes": "task: 10% of its --episodes",
+}
 
 
 def _paper_values(task: str, policy: str) -> dict[str, Any]:
@@ -175,7 +192,9 @@ class RunConfig:
     """One S2A2 run: collect demonstrations, train a policy, evaluate it, export it."""
 
     stage: Annotated[Stage, choice_arg("stage", vocab.STAGES)] = "all"
-    """What to run: collect demos, train, eval a checkpoint, all three, analyze latents, export."""
+    """What to run: collect demos, train, eval a checkpoint, all three, analyze latents, export;
+    featurize (recompute the acoustic features of a dataset for other --audio.* settings), sweep
+    (the sensitivity grid)."""
     preset: Annotated[RunPreset | None, *_pick("preset", RUN_PRESETS, "preset")] = None
     """Named preset of the defaults below (quick, ci, paper); recorded with the run."""
     task: Annotated[Task | None, *_pick("task", vocab.TASKS, "task")] = None
@@ -231,6 +250,12 @@ class RunConfig:
     """How many of the latest checkpoints to keep."""
     log_every: Annotated[int | None, _flag("log_every", "INT")] = None
     """Fetch and log training metrics every this many steps."""
+    val_episodes: Annotated[int | None, _flag("val_episodes", "INT")] = None
+    """Demonstrations held out of training for the validation loss and open-loop action error
+    (chosen from --seed, listed in the run's split.json; 0: none; a dataset of fewer than 4
+    holds none out)."""
+    val_every: Annotated[int | None, _flag("val_every", "INT")] = None
+    """Validate on the held-out demonstrations every this many steps (0: only at the end)."""
     resume: bool = False
     """Continue the run in run_name from its latest checkpoint."""
     overwrite: bool = False
@@ -241,10 +266,16 @@ class RunConfig:
     """Export destination for --stage export (default: <run>/export)."""
     audio: AudioSettings = AudioSettings()
     """Microphone arrays, room and audio front-end."""
+    pretrained_backbone: str = ""
+    """A torchvision-format ResNet-18 state dict (.pth / .pt, .npz, .safetensors; e.g.
+    ImageNet weights) that ACT's RGB encoder starts from, as the paper's ACT does ("": random
+    init). ACT only: the paper trains the other policies' encoders from scratch."""
     model: ModelOverrides = ModelOverrides()
     """Fields of the policy's config."""
     table: TableSettings = TableSettings()
     """The grid of ``--stage table`` (tasks, policies, conditions, results folder)."""
+    sweep: SweepSettings = SweepSettings()
+    """The grid of ``--stage sweep`` (arrays, update rates, map variants, results folder)."""
 
     def __post_init__(self):
         for kind, value, valid in (
@@ -274,13 +305,25 @@ class RunConfig:
                 f"--audio-rate-hz must divide the 30 Hz control rate (1, 2, 3, 5, 6, 10, 15, 30), "
                 f"got {hz}"
             )
-        for name in ("eval_every", "video_episodes"):
+        for name in ("eval_every", "video_episodes", "val_episodes", "val_every"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0")
-        if self.image_size is not None and self.image_size < 16:
-            raise ValueError(f"--image-size must be >= 16 px, got {self.image_size}")
-        if self.lr_scale is not None and not self.lr_scale > 0:
-            raise ValueError(f"--lr-scale must be > 0, got {self.lr_scale}")
+        if self.image_size is not None and not 16 <= self.image_size <= MAX_IMAGE_SIZE:
+            raise ValueError(
+                f"--image-size must be in [16, {MAX_IMAGE_SIZE}] px, got {self.image_size}"
+            )
+        if self.lr_scale is not None and not (math.isfinite(self.lr_scale) and self.lr_scale > 0):
+            raise ValueError(f"--lr-scale must be a finite number > 0, got {self.lr_scale}")
+        if self.seed is not None and not 0 <= self.seed < 2**32:
+            raise ValueError(f"--seed must be an integer in [0, 2**32), got {self.seed}")
+        if self.seed is not None and self.n_seeds is not None and self.seed + self.n_seeds > 2**32:
+            raise ValueError(
+                f"--seed {self.seed} with --n-seeds {self.n_seeds} runs seeds past 2**32 - 1"
+            )
+        if self.resume and self.overwrite:
+            raise ValueError(
+                "--resume continues the run's checkpoints and --overwrite deletes them: pass one"
+            )
 
     # ---- resolution ------------------------------------------------------------------------
 
@@ -304,10 +347,17 @@ class RunConfig:
         if name == "paper":
             vals.update(_paper_values(task, policy))
         vals.update(given)
+        if name == "paper" and "val_episodes" not in given:
+            vals["val_episodes"] = max(1, vals["episodes"] // 10)
         cfg = dataclasses.replace(self, **vals)
         audio = resolve_audio(self.audio)
         model = resolve_model(
-            cfg.policy, cfg.policy_preset, cfg.condition, cfg.image_size, audio, self.model
+            cfg.policy,
+            cfg.policy_preset,
+            cfg.condition,
+            cfg.image_size,
+            audio,
+            _with_backbone(self.model, cfg.policy, self.pretrained_backbone),
         )
         return dataclasses.replace(cfg, audio=audio, model=model)
 
@@ -347,7 +397,12 @@ class RunConfig:
             ValueError: a key that is no field (names the valid ones).
         """
         d = dict(d)
-        groups = {"audio": AudioSettings, "model": ModelOverrides, "table": TableSettings}
+        groups = {
+            "audio": AudioSettings,
+            "model": ModelOverrides,
+            "table": TableSettings,
+            "sweep": SweepSettings,
+        }
         for key, group in groups.items():
             sub = d.pop(key, None) or {}
             valid = [f.name for f in dataclasses.fields(group)]
@@ -364,7 +419,7 @@ class RunConfig:
         out = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name == "table":
+            if f.name in ("table", "sweep"):
                 continue
             if f.name in ("audio", "model"):
                 out.update({f"{f.name}.{k}": x for k, x in given(v).items()})
@@ -405,6 +460,34 @@ class RunConfig:
         }
         safe["run_name"] = self.run_name or saved.run_name
         return dataclasses.replace(saved, **safe)
+
+
+def _with_backbone(model: Any, policy: str, path: str) -> Any:
+    """``model`` (the ``--model.*`` overrides) with ``--pretrained-backbone`` applied.
+
+    Raises:
+        ValueError: a policy other than ACT, a file that does not exist, or a different
+            ``--model.pretrained-backbone`` given as well.
+    """
+    if not path:
+        return model
+    if policy != "act":
+        raise ValueError(
+            f"--pretrained-backbone initializes ACT's RGB ResNet-18 (the paper's ImageNet "
+            f"weights); policy {policy!r} trains its encoders from scratch, as in the paper"
+        )
+    if not Path(path).expanduser().is_file():
+        raise ValueError(
+            f"--pretrained-backbone {path!r}: no such file (give a torchvision ResNet-18 state "
+            "dict: .pth / .pt, .npz or .safetensors)"
+        )
+    given_path = getattr(model, "pretrained_backbone", None)
+    if given_path not in (None, "none", path):
+        raise ValueError(
+            f"--pretrained-backbone {path!r} and --model.pretrained-backbone {given_path!r} "
+            "differ; give one"
+        )
+    return dataclasses.replace(model, pretrained_backbone=path)
 
 
 def preset(name: str, **overrides: Any) -> RunConfig:

@@ -187,6 +187,29 @@ class TableSettings:
     """Folder of cells/*.json, table.md, table.csv, table.png (default: results/table_<preset>)."""
 
 
+@dataclasses.dataclass(frozen=True)
+class SweepSettings:
+    """The grid of ``--stage sweep``: the sensitivity of the S2A2 model (ACT on the
+    localization task by default) to one audio setting at a time, the others at their
+    defaults (4 arrays, 10 Hz, map variant A). Each point is a run (collect or re-featurize,
+    train, evaluate); finished points are skipped; the figure is written beside them."""
+
+    axes: tuple[Literal["n_arrays", "audio_rate_hz", "map_variant"], ...] = (
+        "n_arrays",
+        "audio_rate_hz",
+        "map_variant",
+    )
+    """Settings swept (one panel each)."""
+    n_arrays: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
+    """Numbers of microphone arrays (--audio.n-arrays)."""
+    audio_rate_hz: tuple[int, ...] = (1, 2, 3, 5, 6, 10, 15, 30)
+    """Audio update rates in Hz (--audio-rate-hz; each divides the 30 Hz control rate)."""
+    map_variant: tuple[str, ...] = ("A", "B", "C", "D", "E")
+    """Spatial-map representations (--audio.map-variant)."""
+    results_dir: str = ""
+    """Folder of cells/*.json, sweep.csv, sweep.png (default: results/sweep_<preset>)."""
+
+
 FrontendPreset = Literal["sim", "real"]
 #: Values of the room and array fields of :class:`AudioSettings` not given.
 ROOM_DEFAULTS = dict(frontend_preset="sim", n_arrays=4, absorption=DEFAULT_ABSORPTION, max_order=3)

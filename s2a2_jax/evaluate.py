@@ -31,7 +31,9 @@ class EvalResult:
         success_rate: fraction of successful episodes.
         ci95: (low, high) Wilson 95% interval of the success rate.
         records: per-episode dicts (index, success, steps, sound id, source position).
-        frames: optional (n_video, T, ...) arrays for a video (rgb, spatial_map), else None.
+        frames: for a video, else None: the :data:`VIDEO_KEYS` arrays (n_video, T, ...) (the
+            observation after each step, the acoustic scene before it) and ``sound_id``,
+            ``sound_offset`` (n_video,) to re-render the microphone signals.
     """
 
     success: np.ndarray
@@ -49,6 +51,10 @@ class EvalResult:
             f"success {self.success_rate * 100:.1f}% ({int(self.success.sum())}/{n}), "
             f"95% CI [{lo * 100:.1f}, {hi * 100:.1f}]%"
         )
+
+
+#: Per-step arrays kept for the video episodes (``EvalResult.frames``, each (n_video, T, ...)).
+VIDEO_KEYS = ("rgb", "spatial_map", "spectrogram", "source_pos", "source_active")
 
 
 def wilson_interval(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -137,6 +143,11 @@ def make_rollout(
                 a = pbase.unnormalize_actions(cfg, a)
             else:
                 a = policy_step(ps.obs, t, key)
+            info = ps.env.info
+            scene_before = (
+                info["source_pos"],
+                info.get("source_active", jnp.ones(info["source_pos"].shape[:1], bool)),
+            )
             ps, obs = step(ps, a)
             env_done = ps.env.done.astype(bool)
             env_success = ps.env.metrics["success"].astype(bool)
@@ -149,6 +160,11 @@ def make_rollout(
                 frames = {
                     "rgb": obs["rgb"][:n_video],
                     "spatial_map": obs["spatial_map"][:n_video],
+                    "spectrogram": obs["spectrogram"][:n_video],
+                    # The acoustic scene before the step (state t), as the audio hop of step
+                    # t is rendered: enough to re-render the microphone signals afterwards.
+                    "source_pos": scene_before[0][:n_video],
+                    "source_active": scene_before[1][:n_video],
                 }
             if record_latents:
                 # Same history and key as the re-plan of this step: the features of the chunk
@@ -184,6 +200,7 @@ def make_rollout(
             "steps_to_done": t_done,
             "sound_id": info["sound_id"],
             "source_pos": info["source_pos"],
+            "sound_offset": getattr(ps, "sound_offset", jnp.zeros((n,), jnp.int32)),
             "frames": frames,
         }
 
@@ -202,6 +219,7 @@ def evaluate(
     compiled=None,
     record_latents: bool = False,
     reset_keys=None,
+    on_episodes=None,
 ) -> EvalResult:
     """Evaluates a policy on ``n_episodes`` environments in parallel.
 
@@ -220,6 +238,8 @@ def evaluate(
             ``fold_in(fold_in(key, i), 0)`` (e.g. to replay the episodes of a dataset).
         record_latents: see :func:`make_rollout`; the result's ``latents`` then holds
             ``intermediate`` (T, N, D1), ``final`` (T, N, D2), ``replanned`` and ``alive`` (T, N).
+        on_episodes: optional ``callback(done, total)`` after each compiled call (one call per
+            episode on the CPU, one for all elsewhere), for a progress display.
 
     Returns:
         An :class:`EvalResult`.
@@ -242,6 +262,8 @@ def evaluate(
     )
     if not sequential:
         out = jax.device_get(fn(graphdef, params, rest, keys, reset_keys))
+        if on_episodes is not None:
+            on_episodes(n_episodes, n_episodes)
     else:
         # On the CPU one episode per call is much faster than a vmapped batch (see make_rollout);
         # episode i keeps its own keys, so the results do not depend on the batching.
@@ -250,13 +272,13 @@ def evaluate(
             rk = None if reset_keys is None else reset_keys[i : i + 1]
             o = jax.device_get(fn(graphdef, params, rest, keys[i : i + 1], rk))
             if i >= n_video:
-                o["frames"] = {
-                    k_: v for k_, v in o["frames"].items() if k_ not in ("rgb", "spatial_map")
-                }
+                o["frames"] = {k_: v for k_, v in o["frames"].items() if k_ not in VIDEO_KEYS}
             outs.append(o)
+            if on_episodes is not None:
+                on_episodes(i + 1, n_episodes)
         out = {
             k_: np.concatenate([np.asarray(o[k_]) for o in outs])
-            for k_ in ("success", "done", "steps_to_done", "sound_id", "source_pos")
+            for k_ in ("success", "done", "steps_to_done", "sound_id", "source_pos", "sound_offset")
         }
         out["frames"] = {
             k_: np.concatenate([o["frames"][k_] for o in outs if k_ in o["frames"]], axis=1)
@@ -276,9 +298,9 @@ def evaluate(
     ]
     frames = latents = None
     if n_video:
-        frames = {
-            k_: np.swapaxes(np.asarray(out["frames"][k_]), 0, 1) for k_ in ("rgb", "spatial_map")
-        }
+        frames = {k_: np.swapaxes(np.asarray(out["frames"][k_]), 0, 1) for k_ in VIDEO_KEYS}
+        frames["sound_id"] = np.asarray(out["sound_id"])[:n_video]
+        frames["sound_offset"] = np.asarray(out["sound_offset"])[:n_video]
     if record_latents:
         latents = {
             "intermediate": np.asarray(out["frames"]["latent_intermediate"]),

@@ -13,7 +13,9 @@ never import each other (``envs`` and ``audio``). Per control step (30 Hz):
   previous update); in between, the features are held.
 
 The observation dict has the policy contract's keys: ``rgb`` uint8 (2, H, W, 3), ``spatial_map``
-float32 (H, W, n_arrays), ``spectrogram`` float32 (H, W), ``state`` float32 (9,).
+float32 (H, W, n_arrays), ``spectrogram`` float32 (H, W), ``state`` float32 (9,); and three small
+vectors for the diagnostic conditions (``oracle*``, not in the paper; :func:`privileged_obs`):
+``objects`` float32 (6,), ``truth`` float32 (4,) and ``heard`` float32 (2 + N_BANDS,).
 
 Everything is pure and jittable; ``jax.vmap`` ``reset`` over keys and ``step`` over states, or
 use :meth:`Pipeline.step_batch` for a batch reset together (one audio ``lax.cond`` for the whole
@@ -38,6 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from s2a2_jax import vocab
 
 CONTROL_HZ = 30
 
@@ -193,6 +197,7 @@ class Pipeline:
             "spatial_map": features["spatial_map"].astype(jnp.float32),
             "spectrogram": features["spectrogram"].astype(jnp.float32),
             "state": env_state.obs["state"].astype(jnp.float32),
+            **privileged_obs(env_state.info, features),
         }
 
     # -- public API ----------------------------------------------------------------------------
@@ -315,6 +320,54 @@ class Pipeline:
 #: Energy absorption of the room's walls. The paper does not give it; 0.3 is a furnished room
 #: (RT60 about 0.5 s in a 10 x 10 x 3 m room by Sabine's formula).
 DEFAULT_ABSORPTION = 0.3
+
+
+#: Objects in the ``objects`` vector (tasks with one object pad the second with zeros).
+MAX_OBJECTS = 2
+#: Frequency bands of the ``heard`` vector's spectrogram energies.
+N_BANDS = 4
+if vocab.VECTOR_DIMS != {"objects": 3 * MAX_OBJECTS, "truth": 4, "heard": 2 + N_BANDS}:
+    raise ImportError(f"vocab.VECTOR_DIMS {vocab.VECTOR_DIMS} disagrees with privileged_obs")
+
+
+def band_energies(spectrogram: jax.Array, n_bands: int = N_BANDS) -> jax.Array:
+    """Spectral shape of a Spotforming spectrogram (..., H frequency rows, W time columns):
+    the mean over ``n_bands`` equal bands of rows, divided by the sum over bands (so
+    independent of the loudness) -> (..., n_bands)."""
+    h = spectrogram.shape[-2]
+    edges = np.linspace(0, h, n_bands + 1).round().astype(int)
+    bands = zip(edges[:-1], edges[1:], strict=True)
+    e = jnp.stack([spectrogram[..., a:b, :].mean(axis=(-2, -1)) for a, b in bands], -1)
+    return e / (e.sum(-1, keepdims=True) + 1e-6)
+
+
+def privileged_obs(info: dict, features: dict) -> dict:
+    """The vector observations of the diagnostic ``oracle*`` conditions (not in the paper).
+
+    * ``objects`` (6,): every object's centre (m, room frame; a one-object task pads zeros).
+      The boxes are fixed per task, so their positions would be a constant input: left out.
+    * ``truth`` (4,): the acoustic facts from the simulator: one-hot of which object sounds
+      (``info["target_object"]``) and one-hot of the sound id (A, B; it names the box in
+      identification and li).
+    * ``heard`` (2 + N_BANDS,): the front-end's own live estimate of the same facts, from the
+      features the pipeline computed (never from the simulator): the spatial map's peak
+      (``peak_xy``, m, room frame) and the spectrogram's :func:`band_energies`.
+    """
+    obj = jnp.asarray(info["object_pos"], jnp.float32)
+    objects = jnp.zeros((MAX_OBJECTS, 3), jnp.float32).at[: obj.shape[0]].set(obj).reshape(-1)
+    truth = jnp.concatenate(
+        [
+            jax.nn.one_hot(info["target_object"], 2, dtype=jnp.float32),
+            jax.nn.one_hot(info["sound_id"], 2, dtype=jnp.float32),
+        ]
+    )
+    heard = jnp.concatenate(
+        [
+            features["peak_xy"].astype(jnp.float32),
+            band_energies(features["spectrogram"].astype(jnp.float32)),
+        ]
+    )
+    return {"objects": objects, "truth": truth, "heard": heard}
 
 
 def _with_size(audio_config, size: int):

@@ -1,13 +1,13 @@
-"""What a run shows a reader: the loss and success plots, the evaluation GIF, the summary table.
+"""What a run shows a reader: the loss and success plots, the evaluation video (mp4 with
+sound), the summary table.
 
 Everything here reads and writes files of the run folder (see :mod:`s2a2_jax.workspace`):
-``metrics.jsonl`` and ``eval.json`` in, ``loss.png``, ``success.png`` and ``eval.gif`` out.
+``metrics.jsonl`` and ``eval.json`` in, ``loss.png``, ``success.png`` and ``eval.mp4`` out.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +21,59 @@ def read_metrics(out: Path) -> list[dict]:
     return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
 
 
+#: Prefix of the per-dimension held-out action error keys of ``"val"`` rows.
+MAE_PREFIX = "action_mae_"
+
+
+def loss_figure(recs: list[dict]):
+    """The figure of ``loss.png`` from metrics records, or None without training rows.
+
+    Panel 1: training loss (solid) and held-out validation loss (dashed, ``"val"`` rows) per
+    seed, against steps, on one log axis. Panel 2, when there are ``"val"`` rows: the
+    open-loop action error of every action dimension (mean over seeds; each in the unit its
+    name ends with) against steps, log axis.
+    """
+    import matplotlib.pyplot as plt
+
+    train = [r for r in recs if r.get("kind") == "train" and "loss" in r]
+    if not train:
+        return None
+    val = [r for r in recs if r.get("kind") == "val" and "loss" in r]
+    n_panels = 2 if val else 1
+    fig, axes = plt.subplots(1, n_panels, figsize=(6 * n_panels, 3.5), squeeze=False)
+    ax = axes[0, 0]
+    for i, s in enumerate(sorted({r["seed"] for r in train})):
+        color = f"C{i % 10}"
+        pts = [(r["step"], r["loss"]) for r in train if r["seed"] == s]
+        ax.plot(*zip(*pts, strict=True), color=color, label=f"train, seed {s}")
+        vpts = sorted((r["step"], r["loss"]) for r in val if r["seed"] == s)
+        if vpts:
+            ax.plot(*zip(*vpts, strict=True), "--o", color=color, ms=3, label=f"val, seed {s}")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if val:
+        ax = axes[0, 1]
+        dims = [k for k in val[0] if k.startswith(MAE_PREFIX) and k != MAE_PREFIX + "normalized"]
+        steps = sorted({r["step"] for r in val})
+        for j, k in enumerate(dims):
+            mean = [np.mean([r[k] for r in val if r["step"] == t]) for t in steps]
+            style = "-" if j < 10 else "--"
+            ax.plot(steps, mean, style, color=f"C{j % 10}", label=k[len(MAE_PREFIX) :])
+        ax.set_xlabel("training step")
+        ax.set_ylabel("held-out open-loop action MAE")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return fig
+
+
 def plot_run(out: Path) -> list[Path]:
-    """``loss.png`` (training loss against steps, per seed) and ``success.png`` (evaluation
+    """``loss.png`` (:func:`loss_figure`: training and validation loss, per-dimension held-out
+    action error) and ``success.png`` (evaluation
     success rate against steps, as the paper's Fig. 3) from ``metrics.jsonl`` and eval.json.
 
     Returns:
@@ -36,18 +87,8 @@ def plot_run(out: Path) -> list[Path]:
     out = Path(out)
     recs = read_metrics(out)
     written = []
-    train = [r for r in recs if r.get("kind") == "train" and "loss" in r]
-    if train:
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        for s in sorted({r["seed"] for r in train}):
-            pts = [(r["step"], r["loss"]) for r in train if r["seed"] == s]
-            ax.plot(*zip(*pts, strict=True), label=f"seed {s}")
-        ax.set_xlabel("training step")
-        ax.set_ylabel("loss")
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        fig.tight_layout()
+    fig = loss_figure(recs)
+    if fig is not None:
         fig.savefig(out / "loss.png", dpi=120)
         plt.close(fig)
         written.append(out / "loss.png")
@@ -84,43 +125,92 @@ def plot_run(out: Path) -> list[Path]:
 
 def heat(x: np.ndarray) -> np.ndarray:
     """(H, W) in any range -> (H, W, 3) uint8 with a perceptual colormap (inferno)."""
-    import matplotlib
+    from s2a2_jax import video
 
-    x = np.asarray(x, np.float64)
-    lo, hi = float(x.min()), float(x.max())
-    x = (x - lo) / (hi - lo) if hi > lo else np.zeros_like(x)
-    return (matplotlib.colormaps["inferno"](x)[..., :3] * 255).astype(np.uint8)
+    return video.heat(x)
 
 
-def write_video(path: Path, frames: dict, every: int = 3, scale: int = 2) -> Path:
-    """A GIF of evaluation episodes: front camera | side camera | acoustic spatial map (summed
-    over arrays, top-down view of the workspace), one row per episode, at 10 frames/s.
+#: Frames the last frame of an episode is held in the evaluation video (with its outcome).
+HOLD_FRAMES = 15
+
+
+def episode_clip(
+    frames: dict, e: int, record: dict | None = None, pipeline=None, scale: int = 2
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The frames and the microphone mix of episode ``e`` of a video.
 
     Args:
-        path: the GIF to write (atomically).
-        frames: ``rgb`` (E, T, 2, H, W, 3) uint8 and ``spatial_map`` (E, T, H, W, N).
-        every: keep every this many control steps (3: 10 frames/s at 30 Hz).
+        frames: ``EvalResult.frames`` (``evaluate.VIDEO_KEYS`` arrays (E, T, ...), ``sound_id``
+            and ``sound_offset`` (E,)).
+        e: the episode.
+        record: its ``EvalResult.records`` entry (steps, success), for the caption; without it
+            the whole rollout is shown, uncaptioned outcome.
+        pipeline: the evaluation pipeline, to re-render the microphone signals (None: silent).
+        scale: integer upscaling of each frame.
+
+    Returns:
+        ``(video (T', H', W', 3) uint8, mix (N,) float32 at pipeline.room.fs or None)``: the
+        episode up to its end, its last frame held :data:`HOLD_FRAMES` frames showing the
+        outcome.
+    """
+    from s2a2_jax import mic_audio, video
+
+    n_t = np.asarray(frames["rgb"]).shape[1]
+    t_end = max(1, min(n_t, int(record["steps"]) if record else n_t))
+    outcome = np.full(t_end, "", dtype=object)
+    if record is not None:
+        outcome[-1] = "success" if record["success"] else "failure"
+    spec = frames.get("spectrogram")
+    clip = video.episode_frames(
+        frames["rgb"][e, :t_end],
+        frames["spatial_map"][e, :t_end],
+        None if spec is None else spec[e, :t_end],
+        title=f"episode {e}",
+        outcome=outcome,
+        scale=scale,
+    )
+    clip = np.concatenate([clip, np.repeat(clip[-1:], HOLD_FRAMES, 0)])
+    mix = None
+    if pipeline is not None and "source_pos" in frames:
+        sig = mic_audio.render_episode(
+            pipeline,
+            frames["source_pos"][e, :t_end],
+            frames["source_active"][e, :t_end],
+            int(frames["sound_id"][e]),
+            int(frames["sound_offset"][e]),
+        )
+        n_total = round(len(clip) * pipeline.room.fs / 30)
+        mix = np.pad(mic_audio.mix(sig), (0, max(0, n_total - len(sig))))
+    return clip, mix
+
+
+def write_video(
+    path: Path, frames: dict, records: list[dict] | None = None, pipeline=None, scale: int = 2
+) -> Path:
+    """The evaluation video: an H.264 mp4 at 30 frames/s of the video episodes one after the
+    other, each frame front camera | side camera | acoustic spatial map (summed over arrays,
+    top-down view of the workspace) | Spotforming spectrogram, captioned with the episode,
+    the step and, on its held last frame, success or failure; the audio track is the
+    microphone mix re-rendered from the episode's acoustic scene (silent without
+    ``pipeline``).
+
+    Args:
+        path: the mp4 to write (atomically).
+        frames: ``EvalResult.frames``.
+        records: ``EvalResult.records`` (the first E are the video episodes), for the outcome.
+        pipeline: the evaluation pipeline (for the audio), or None.
         scale: integer upscaling of each frame.
     """
-    from PIL import Image
+    from s2a2_jax import video
 
-    rgb = np.asarray(frames["rgb"])
-    smap = np.asarray(frames["spatial_map"])
-    n_ep, n_t = rgb.shape[:2]
-    images = []
-    for t in range(0, n_t, every):
-        rows = []
-        for e in range(n_ep):
-            m = heat(smap[e, t].sum(-1))
-            rows.append(np.concatenate([rgb[e, t, 0], rgb[e, t, 1], m], axis=1))
-        img = np.concatenate(rows, axis=0)
-        if scale > 1:
-            img = img.repeat(scale, 0).repeat(scale, 1)
-        images.append(Image.fromarray(img))
-    tmp = path.with_name(path.name + ".tmp.gif")
-    images[0].save(tmp, save_all=True, append_images=images[1:], duration=100, loop=0)
-    os.replace(tmp, path)
-    return path
+    clips, mixes = [], []
+    for e in range(np.asarray(frames["rgb"]).shape[0]):
+        clip, mix = episode_clip(frames, e, records[e] if records else None, pipeline, scale)
+        clips.append(clip)
+        mixes.append(mix)
+    audio = np.concatenate(mixes) if mixes and all(m is not None for m in mixes) else None
+    rate = pipeline.room.fs if pipeline is not None else 16000
+    return video.write_mp4(path, np.concatenate(clips), 30, audio=audio, audio_rate_hz=rate)
 
 
 def print_summary(console, cfg, summary: dict, out: Path) -> None:
@@ -146,4 +236,4 @@ def print_summary(console, cfg, summary: dict, out: Path) -> None:
         "",
     )
     console.print(t)
-    console.print(f"outputs in {out}/ (eval.json, loss.png, success.png, eval.gif, tb/)")
+    console.print(f"outputs in {out}/ (eval.json, loss.png, success.png, eval.mp4, tb/)")

@@ -128,11 +128,16 @@ def stage_collect(cfg: RunConfig) -> Path:
                 f"[green]dataset[/] {root}: {have} episodes already collected"
             )
             return root
-    if cfg.audio != workspace.default_audio():
-        raise ValueError(
-            "collection records the default arrays, room and front-end; --audio.* flags other "
-            "than the defaults reach evaluation only (collect with the defaults)"
+    if root != workspace.default_dataset_root(cfg):
+        # Other arrays, room, front-end or rate: collect the default dataset (physics and
+        # cameras run once), then compute this config's features from its source track.
+        import dataclasses
+
+        default = dataclasses.replace(
+            cfg, audio=workspace.default_audio(), audio_rate_hz=workspace.DEFAULT_AUDIO_RATE_HZ
         )
+        stage_collect(default)
+        return stage_featurize(cfg)
     t0 = time.perf_counter()
     collect.collect(
         cfg.task,
@@ -156,6 +161,37 @@ def stage_collect(cfg: RunConfig) -> Path:
     return root
 
 
+def stage_featurize(cfg: RunConfig) -> Path:
+    """Writes the dataset of the run's ``--audio.*`` settings and ``--audio-rate-hz`` from the
+    default dataset's source track (:mod:`s2a2_jax.featurize`: no physics, no cameras);
+    returns its folder. Episodes already featurized are kept.
+
+    Raises:
+        ValueError: the run asks for the default settings (that dataset is the source).
+        DatasetError: the default dataset is missing or incomplete.
+    """
+    import dataclasses
+
+    from s2a2_jax import featurize
+
+    src, dst = workspace.default_dataset_root(cfg), workspace.dataset_root(cfg)
+    if src == dst:
+        raise ValueError(
+            "--stage featurize computes the features of other audio settings: give --audio.* "
+            "flags or an --audio-rate-hz other than the defaults (the default dataset, "
+            f"{src}, is the source)"
+        )
+    config = {"audio": dataclasses.asdict(cfg.audio), "audio_rate_hz": cfg.audio_rate_hz}
+    t0 = time.perf_counter()
+    featurize.featurize(
+        src, dst, workspace.make_pipeline(cfg), config=config, batch=cfg.collect_batch
+    )
+    workspace.console().print(
+        f"[green]featurized[/] {src.name} -> {dst} in {time.perf_counter() - t0:.1f} s"
+    )
+    return dst
+
+
 # ---------------------------------------------------------------------------------- train
 
 
@@ -166,27 +202,62 @@ class _Evaluator:
         self.cfg, self.pcfg, self.pipeline, self.n_video = cfg, pcfg, pipeline, n_video
         self._fn = None
 
-    def __call__(self, model, key):
+    def __call__(self, model, key, progress: bool = False):
         import jax
 
         from policies import base as pbase
         from s2a2_jax import evaluate as ev
+        from s2a2_jax.train.metrics import progress_bar
 
         gd, params, rest = pbase.split(model)
         if self._fn is None:
+            if progress:
+                workspace.console().print(
+                    "compiling the evaluation rollout (the first episode includes it) ..."
+                )
             self._fn = jax.jit(
                 ev.make_rollout(self.pipeline, self.pcfg, self.cfg.episode_steps, self.n_video),
                 static_argnums=0,
             )
-        return ev.evaluate(
-            self.pipeline,
-            self.pcfg,
-            (gd, params, rest),
-            key,
-            n_episodes=self.cfg.eval_episodes,
-            n_steps=self.cfg.episode_steps,
-            n_video=self.n_video,
-            compiled=self._fn,
+        with progress_bar(progress) as bar:
+            job = bar.add_task("eval episodes", total=self.cfg.eval_episodes, info="")
+            return ev.evaluate(
+                self.pipeline,
+                self.pcfg,
+                (gd, params, rest),
+                key,
+                n_episodes=self.cfg.eval_episodes,
+                n_steps=self.cfg.episode_steps,
+                n_video=self.n_video,
+                compiled=self._fn,
+                on_episodes=lambda done, _total: bar.update(job, completed=done),
+            )
+
+
+def run_steps_of(cfg: RunConfig) -> tuple[int, str]:
+    """The run's optimizer steps (``--steps`` for the policy, after the budgets of any earlier
+    phase: VQ-BeT's VQ-VAE) and their description."""
+    from s2a2_jax.train.step import phases_of, run_steps
+
+    phases = phases_of(cfg.policy_config())
+    total = run_steps(phases, cfg.steps)
+    if len(phases) == 1:
+        return total, f"{total} steps"
+    parts = [f"{p.name} {p.steps}" for p in phases[:-1]] + [f"{phases[-1].name} {cfg.steps}"]
+    return total, f"{total} steps ({' + '.join(parts)})"
+
+
+def _check_map_channels(ds, pcfg) -> None:
+    """The policy takes the spatial map's channels of the run's ``--audio.*`` settings; the
+    dataset must hold maps of that many (one per array; 3 for variant E)."""
+    if "spatial_map" not in pcfg.obs_keys:
+        return
+    have = int(ds.stored(0)["spatial_map"].shape[-1])
+    if have != int(pcfg.n_map_channels):
+        raise ValueError(
+            f"{ds.root}: spatial maps of {have} channels, but the run's audio settings give "
+            f"{pcfg.n_map_channels} (--audio.n-arrays / --audio.map-variant); collect or "
+            "re-featurize (--stage featurize) the dataset for these settings"
         )
 
 
@@ -195,34 +266,40 @@ def stage_train(cfg: RunConfig):
     the run already holds a finished checkpoint)."""
     import jax
 
-    from s2a2_jax import data
+    from s2a2_jax import data, frontend_record, holdout
     from s2a2_jax.train import Trainer
 
     out = workspace.run_dir(cfg)
+    total, steps_text = run_steps_of(cfg)
     if not cfg.resume and not cfg.overwrite:
         done = workspace.latest_step(workspace.checkpoint_dir(cfg))
-        if done is not None and done >= cfg.steps:
+        if done is not None and done >= total:
             workspace.console().print(
-                f"[yellow]train[/] {out} already holds a checkpoint at step {done} >= --steps "
-                f"{cfg.steps}: keeping it (--overwrite retrains, --resume --steps N continues)"
+                f"[yellow]train[/] {out} already holds a checkpoint at step {done} >= "
+                f"{steps_text}: keeping it (--overwrite retrains, --resume --steps N continues)"
             )
             return None
         if done is not None:
             raise ValueError(
                 f"{workspace.checkpoint_dir(cfg)} holds an unfinished run (step {done} of "
-                f"{cfg.steps}): pass --resume to continue it or --overwrite to start again"
+                f"{steps_text}): pass --resume to continue it or --overwrite to start again"
             )
     ds = data.Dataset(workspace.dataset_root(cfg), task=cfg.task, image_size=cfg.image_size)
     pcfg = cfg.policy_config(ds.stats)
+    _check_map_channels(ds, pcfg)
     seeds = list(range(cfg.seed, cfg.seed + cfg.n_seeds))
+    out.mkdir(parents=True, exist_ok=True)
+    split, validator = holdout.setup(cfg, ds, pcfg, out)
     sampler = data.Sampler(
-        ds,
+        split.train,
         pcfg.obs_keys,
         cfg.batch_size,
         pcfg.n_obs_steps,
         pcfg.horizon,
         seed=cfg.seed,
         exec_start=pcfg.exec_start,
+        # Seeds of a multi-seed run are independent runs: each draws its own batches.
+        seeds=seeds if len(seeds) > 1 else None,
     )
     workspace.save_run_config(cfg)
     eval_fn = None
@@ -247,19 +324,26 @@ def stage_train(cfg: RunConfig):
         log_every=cfg.log_every,
         eval_every=cfg.eval_every,
         eval_fn=eval_fn,
+        validator=validator,
         lr_scale=cfg.lr_scale,
         overwrite=cfg.overwrite,
+        extra_meta={"frontend": frontend_record.of_dataset(ds.meta)},
+        batch_per_seed=len(seeds) > 1,
     )
     workspace.console().print(
         f"[bold]train[/] {cfg.policy} ({cfg.policy_preset}) / {cfg.condition} on {cfg.task}: "
-        f"{len(ds)} demos, {sampler.n_steps} steps, batch {cfg.batch_size}, {cfg.steps} steps, "
+        f"{len(split.train)} demos ({len(split.val_positions)} held out), "
+        f"{sampler.n_steps} steps, batch {cfg.batch_size}, {steps_text}, "
         f"seeds {seeds}, devices {jax.device_count()}"
     )
     t0 = time.perf_counter()
-    result = tr.fit(sampler.iterate, cfg.steps, resume=cfg.resume)
+    result = tr.fit(sampler.iterate, total, resume=cfg.resume)
     workspace.console().print(
         f"[green]trained[/] {result.step} steps in {time.perf_counter() - t0:.1f} s"
     )
+    if validator is not None and validator.history:
+        workspace.console().print(holdout.summary(validator))
+    report.plot_run(out)
     return result
 
 
@@ -277,7 +361,7 @@ def stage_eval(cfg: RunConfig) -> dict:
     results = []
     t0 = time.perf_counter()
     for i in range(trained.n_seeds):
-        res = evaluator(trained.model(i), jax.random.key(20_000 + cfg.seed))
+        res = evaluator(trained.model(i), jax.random.key(20_000 + cfg.seed), progress=True)
         results.append(res)
         workspace.console().print(f"seed {i}: {res.summary()}")
     dt = time.perf_counter() - t0
@@ -298,10 +382,35 @@ def stage_eval(cfg: RunConfig) -> dict:
     }
     workspace.write_json(out / "eval.json", summary)
     if results and results[0].frames is not None:
-        report.write_video(out / "eval.gif", results[0].frames)
+        _eval_media(out, cfg, trained, results[0], evaluator.pipeline)
     report.plot_run(out)
     report.print_summary(workspace.console(), cfg, summary, out)
     return summary
+
+
+def _eval_media(out: Path, cfg: RunConfig, trained, result, pipeline) -> None:
+    """``eval.mp4`` (both cameras, map, spectrogram, outcome; the microphone mix as sound) and,
+    in TensorBoard (seed 0's run), the first video episode's map and spectrogram at its
+    middle step, the video as a frame grid, and a histogram of the episodes' lengths."""
+    from s2a2_jax.train import metrics
+
+    c = workspace.console()
+    c.print("writing eval.mp4 (re-rendering the microphone signals) ...")
+    report.write_video(out / "eval.mp4", result.frames, result.records, pipeline)
+    f, step = result.frames, int(trained.checkpoint.step)
+    t_mid = max(0, min(int(result.records[0]["steps"]), f["rgb"].shape[1]) // 2 - 1)
+    clip, _ = report.episode_clip(f, 0, result.records[0], None, scale=1)
+    metrics.write_media(
+        out,
+        cfg.seed,
+        step,
+        images={
+            "eval/spatial_map": report.heat(f["spatial_map"][0, t_mid].sum(-1)),
+            "eval/spectrogram": report.heat(f["spectrogram"][0, t_mid][::-1]),
+        },
+        videos={"eval/episode_0": clip},
+        histograms={"eval/steps_to_done": result.steps_to_done},
+    )
 
 
 def stage_table(cfg: RunConfig) -> list[dict]:
@@ -335,6 +444,41 @@ def stage_table(cfg: RunConfig) -> list[dict]:
     return cells
 
 
+def stage_sweep(cfg: RunConfig) -> list[dict]:
+    """Runs the sensitivity grid of ``cfg.sweep`` (each point: collect or re-featurize, train,
+    evaluate) and draws its figure; finished points (``<results>/cells``) are skipped.
+
+    ``cfg`` stays unresolved, as for :func:`stage_table`: each point resolves the same flags
+    with its own audio setting.
+    """
+    from s2a2_jax import sweep
+
+    results = Path(cfg.sweep.results_dir or f"results/sweep_{cfg.preset or 'quick'}")
+    c = workspace.console()
+    todo = sweep.points(cfg.sweep)
+    c.print(f"[bold]sweep[/] {len(todo)} points ({', '.join(cfg.sweep.axes)}) -> {results}/")
+    cells = sweep.run_sweep(cfg, results, run_cell=lambda point: run(point)["eval"], log=c.print)
+    c.print(f"[green]sweep[/] {len(cells)} points in {results}/ (sweep.csv, sweep.png)")
+    return cells
+
+
+def stage_export_dataset(cfg: RunConfig) -> Path:
+    """Writes the task's dataset as a LeRobotDataset v3.0 folder (``--export-dir``, default
+    ``<dataset>_lerobot``; :mod:`s2a2_jax.lerobot_export`); returns it. ``--overwrite``
+    replaces an existing export once the new one is complete."""
+    from s2a2_jax import lerobot_export
+
+    src = workspace.dataset_root(cfg)
+    dest = Path(cfg.export_dir) if cfg.export_dir else src.with_name(src.name + "_lerobot")
+    t0 = time.perf_counter()
+    lerobot_export.export_dataset(src, dest, overwrite=cfg.overwrite)
+    workspace.console().print(
+        f"[green]exported[/] {src} as LeRobotDataset v3.0 to {dest} in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
+    return dest
+
+
 def stage_export(cfg: RunConfig) -> Path:
     """Exports seed 0 of the run's latest checkpoint to PyTorch (and ONNX); returns the folder."""
     from s2a2_jax.export import convert
@@ -359,6 +503,8 @@ def run(cfg: RunConfig) -> dict:
     cfg = workspace.resolve_stage(cfg)
     if cfg.stage == "table":
         return {"table": stage_table(cfg)}
+    if cfg.stage == "sweep":
+        return {"sweep": stage_sweep(cfg)}
     c = workspace.console()
     dev = jax.devices()[0]
     c.print(
@@ -374,6 +520,10 @@ def run(cfg: RunConfig) -> dict:
             t = time.perf_counter()
             out["dataset"] = str(stage_collect(cfg))
             stage_times["collect"] = time.perf_counter() - t
+        if cfg.stage == "featurize":
+            t = time.perf_counter()
+            out["dataset"] = str(stage_featurize(cfg))
+            stage_times["featurize"] = time.perf_counter() - t
         if cfg.stage in ("train", "all"):
             t = time.perf_counter()
             result = stage_train(cfg)
@@ -389,6 +539,8 @@ def run(cfg: RunConfig) -> dict:
             out["analyze"] = analyze.run(cfg)
         if cfg.stage == "export":
             out["export"] = str(stage_export(cfg))
+        if cfg.stage == "export-dataset":
+            out["lerobot"] = str(stage_export_dataset(cfg))
     stage_times["total"] = time.perf_counter() - t0
     out["stage_seconds"] = stage_times
     out["compilation"] = comp.as_dict()

@@ -13,16 +13,45 @@ from typing import Any, Literal, get_args
 
 Task = Literal["localization", "identification", "li", "exploratory"]
 Policy = Literal["act", "diffusion", "vqbet", "pi0"]
-Condition = Literal["baseline", "s2a2", "wo_spec", "wo_spat"]
+Condition = Literal[
+    "baseline", "s2a2", "wo_spec", "wo_spat", "oracle", "oracle_blind", "oracle_heard"
+]
 PolicyPreset = Literal["paper", "tiny", "quick", "ci"]
-Stage = Literal["collect", "train", "eval", "all", "analyze", "export", "table"]
+Stage = Literal[
+    "collect",
+    "train",
+    "eval",
+    "all",
+    "analyze",
+    "export",
+    "table",
+    "featurize",
+    "sweep",
+    "export-dataset",
+]
 
 #: Task names, in the paper's order.
 TASKS: tuple[str, ...] = get_args(Task)
 #: Policy names, in the paper's order.
 POLICIES: tuple[str, ...] = get_args(Policy)
-#: Input conditions of the paper's results table.
-CONDITIONS: tuple[str, ...] = get_args(Condition)
+#: Input conditions of the paper's results table (Sec. 4.1).
+CONDITIONS: tuple[str, ...] = ("baseline", "s2a2", "wo_spec", "wo_spat")
+#: Diagnostic input conditions of this stack, NOT in the paper (the learning ladder,
+#: ``s2a2_jax.ladder``): vectors only, no image and no audio encoder. ``oracle``: the state
+#: plus the simulator's privileged facts (object centres, which object sounds, which sound);
+#: ``oracle_blind``: without the acoustic facts; ``oracle_heard``: the acoustic facts replaced
+#: by the front-end's live estimate (spatial-map peak position, spectrogram band energies).
+DIAGNOSTIC_CONDITIONS: tuple[str, ...] = ("oracle", "oracle_blind", "oracle_heard")
+#: Widths of the diagnostic conditions' vector observations (besides ``state``; produced by
+#: ``s2a2_jax.pipeline.privileged_obs``, stored by collection, concatenated to the state by the
+#: policies): object centres (2 objects x 3, m), the simulator's acoustic facts (one-hot of the
+#: sounding object, one-hot of the sound), the front-end's estimate (spatial-map peak x, y in m
+#: + 4 spectrogram band energies).
+VECTOR_DIMS: dict[str, int] = {"objects": 6, "truth": 4, "heard": 6}
+#: Every input condition a policy accepts: the paper's, then the diagnostic ones.
+ALL_CONDITIONS: tuple[str, ...] = get_args(Condition)
+if ALL_CONDITIONS != CONDITIONS + DIAGNOSTIC_CONDITIONS:
+    raise ImportError(f"vocab.Condition {ALL_CONDITIONS} != {CONDITIONS + DIAGNOSTIC_CONDITIONS}")
 #: Policy size presets.
 POLICY_PRESETS: tuple[str, ...] = get_args(PolicyPreset)
 #: Stages of ``train.py``.

@@ -93,7 +93,7 @@ def resolve_stage(cfg: RunConfig) -> RunConfig:
         FileNotFoundError: a stage after training on a run that has no saved config.
         ValueError: a flag that contradicts the saved config (names both values).
     """
-    if cfg.stage == "table":
+    if cfg.stage in ("table", "sweep"):
         cfg.resolve()  # every cell shares these flags: fail now on a bad combination
         return cfg
     if cfg.stage not in AFTER_TRAIN:
@@ -108,14 +108,30 @@ def default_audio() -> Any:
 
 def dataset_root(cfg: RunConfig) -> Path:
     """The run's dataset folder: ``s2a2_jax.data.dataset_dir``, with a suffix naming a hash of
-    the audio settings when they are not the defaults (such a dataset holds other features)."""
+    the audio settings when they are not the defaults and one naming the audio update rate
+    when it is not 10 Hz (such a dataset holds other features, ``s2a2_jax.featurize``)."""
     from s2a2_jax import data
 
     root = data.dataset_dir(cfg.data_dir, cfg.task, cfg.image_size)
-    if cfg.audio == default_audio():
-        return root
-    blob = json.dumps(dataclasses.asdict(cfg.audio), sort_keys=True).encode()
-    return root.with_name(f"{root.name}_audio{hashlib.sha1(blob).hexdigest()[:8]}")
+    suffix = ""
+    if cfg.audio != default_audio():
+        blob = json.dumps(dataclasses.asdict(cfg.audio), sort_keys=True).encode()
+        suffix += f"_audio{hashlib.sha1(blob).hexdigest()[:8]}"
+    if cfg.audio_rate_hz not in (None, DEFAULT_AUDIO_RATE_HZ):
+        suffix += f"_{cfg.audio_rate_hz}hz"
+    return root.with_name(root.name + suffix)
+
+
+#: The audio update rate of the default dataset (the paper's 10 Hz).
+DEFAULT_AUDIO_RATE_HZ = 10
+
+
+def default_dataset_root(cfg: RunConfig) -> Path:
+    """The folder of the dataset collected with the default audio settings and rate: the
+    source a dataset of other audio settings is re-featurized from."""
+    from s2a2_jax import data
+
+    return data.dataset_dir(cfg.data_dir, cfg.task, cfg.image_size)
 
 
 def make_pipeline(cfg: RunConfig):

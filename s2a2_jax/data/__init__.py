@@ -9,6 +9,8 @@ standard library (no simulator, no audio, no pipeline; jax only when a jax array
 * :mod:`~s2a2_jax.data.stats`: normalization statistics (``stats.npz``).
 * :mod:`~s2a2_jax.data.format`: atomic writes of records and episodes, :class:`Dataset`.
 * :mod:`~s2a2_jax.data.sampler`: :func:`window_indices` and the prefetching :class:`Sampler`.
+* :mod:`~s2a2_jax.data.split`: held-out demonstrations (a deterministic episode split, a view of
+  some episodes, the fixed validation batches).
 
 Collection (the scripted expert playing through the simulator) is :mod:`s2a2_jax.collect`.
 """

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -59,6 +59,9 @@ class Sampler:
         obs_keys: which observation keys to produce (the policy condition's).
         batch_size, n_obs, horizon: batch shape.
         seed: sampling seed (same seed, same batch sequence).
+        seeds: one independent batch stream per seed, for a multi-seed run: each batch then
+            has a leading seed axis ``(S, B, ...)`` whose slice ``s`` is the batch
+            ``Sampler(..., seed=seeds[s])`` gives at that index (``seed`` is then unused).
         prefetch: batches prepared ahead on ``workers`` threads.
         workers: threads preparing batches in :meth:`iterate`.
         exec_start: as for :func:`window_indices`.
@@ -78,6 +81,7 @@ class Sampler:
         prefetch: int = 4,
         workers: int = 2,
         exec_start: int = 0,
+        seeds: Sequence[int] | None = None,
     ):
         bad = [k for k in obs_keys if k not in OBS_KEYS]
         if bad:
@@ -90,6 +94,9 @@ class Sampler:
         self.obs_keys = tuple(obs_keys)
         self.batch_size, self.n_obs, self.horizon = batch_size, n_obs, horizon
         self.seed = seed
+        self.seeds = None if seeds is None else tuple(int(x) for x in seeds)
+        if self.seeds is not None and (not self.seeds or len(set(self.seeds)) != len(self.seeds)):
+            raise ValueError(f"seeds must be distinct and at least one, got {seeds}")
         self.exec_start = exec_start
         self._lengths = dataset.lengths()
         self._cum = np.concatenate([[0], np.cumsum(self._lengths)])
@@ -101,8 +108,19 @@ class Sampler:
         return int(self._cum[-1])
 
     def batch(self, i: int) -> dict:
-        """Batch number ``i`` (deterministic in ``seed`` and ``i``)."""
-        rng = np.random.default_rng([self.seed, i])
+        """Batch number ``i`` (deterministic in ``seed`` and ``i``; with ``seeds``, one batch
+        per seed stacked on a leading axis, each deterministic in its seed and ``i``)."""
+        if self.seeds is None:
+            return self._batch(self.seed, i)
+        per_seed = [self._batch(s, i) for s in self.seeds]
+        return {
+            "obs": {k: np.stack([b["obs"][k] for b in per_seed]) for k in self.obs_keys},
+            "actions": np.stack([b["actions"] for b in per_seed]),
+            "action_is_pad": np.stack([b["action_is_pad"] for b in per_seed]),
+        }
+
+    def _batch(self, seed: int, i: int) -> dict:
+        rng = np.random.default_rng([seed, i])
         flat = rng.integers(0, self.n_steps, size=self.batch_size)
         ep = np.searchsorted(self._cum, flat, side="right") - 1
         t = flat - self._cum[ep]

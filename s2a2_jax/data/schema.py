@@ -4,7 +4,10 @@ the checks of a ``dataset.json`` record. Standard library only (a leaf every dat
 On-disk format (one folder per task and resolution, ``<data_dir>/<task>_<size>px``)::
 
     dataset.json            format, version, task, resolution, field specs, per-episode records
-                            (seed, length, sound id, source positions, success), failed count
+                            (seed, length, sound id, source positions, success), failed count,
+                            "frontend": the front-end config and array geometry the features
+                            were computed with (``s2a2_jax.frontend_record``; a dataset
+                            without it is read as the simulator's defaults)
     stats.npz               normalization statistics (mean/std/min/max of state, actions and,
                             per channel, rgb, spatial map, spectrogram), computed once after
                             collection, in the layout of ``policies.base.NormStats.from_dict``
@@ -32,11 +35,28 @@ from __future__ import annotations
 
 import json
 import os
+import zlib
 from pathlib import Path
 from typing import Any
 
+from s2a2_jax.vocab import VECTOR_DIMS
+
 FORMAT = "s2a2-dataset"
-VERSION = 2
+#: Version 3: ``state`` is the 9 joint positions (7 arm joints in rad, 2 finger slides in m, the
+#: layout of the action), and each episode record has ``files`` (name -> byte size and CRC-32 of
+#: every stored file, taken at write time), and the top ``stats_digest`` (which episode set and
+#: which ``stats.npz`` bytes the statistics belong to). Version 2 stored the end-effector pose as
+#: the state, so it cannot train or evaluate a policy of this version: collect it again.
+VERSION = 3
+#: Versions :class:`~s2a2_jax.data.format.Dataset` reads.
+READABLE_VERSIONS = (3,)
+#: Why an older version is not readable (named in the error).
+UNREADABLE_WHY = {
+    1: "it quantized maps and spectrograms to a fixed [0, 1] scale",
+    2: "its state is the end-effector pose, not the 9 joint positions",
+}
+#: Seeds are stored as unsigned 32-bit integers (larger ones would collide after truncation).
+SEED_LIMIT = 2**32
 #: Fields stored per step, their dtype, and whether they use the chunked codec.
 STEP_FIELDS = {
     "state": ("float32", False),
@@ -51,8 +71,12 @@ STEP_FIELDS = {
 }
 #: Quantized feature fields and the field holding each one's per-frame (min, max).
 RANGE_OF = {"spatial_map": "spatial_map_range", "spectrogram": "spectrogram_range"}
+#: Optional per-step fields, float32 (T, D) as plain ``.npy``: the vectors of the diagnostic
+#: ``oracle*`` conditions (``vocab.VECTOR_DIMS``; not in the paper). Collection stores them; a
+#: dataset without them (imported demonstrations) still loads but cannot train those conditions.
+OPTIONAL_FIELDS: tuple[str, ...] = tuple(VECTOR_DIMS)
 #: Observation keys of the policy contract and the stored field each comes from.
-OBS_KEYS = ("rgb", "spatial_map", "spectrogram", "state")
+OBS_KEYS = ("rgb", "spatial_map", "spectrogram", "state", *OPTIONAL_FIELDS)
 #: The dataset's record, in the dataset folder.
 META_FILE = "dataset.json"
 #: The normalization statistics, in the dataset folder.
@@ -88,9 +112,12 @@ def read_meta(path: Path, hint: str = "") -> dict[str, Any]:
         DatasetError: the file is not valid JSON (``hint`` is appended to the message).
     """
     try:
-        return json.loads(Path(path).read_text())
-    except json.JSONDecodeError as e:
+        meta = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: corrupted ({e}){hint}") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: not a JSON object (found {type(meta).__name__}){hint}")
+    return meta
 
 
 def check_meta(
@@ -104,8 +131,15 @@ def check_meta(
     """
     if meta.get("format") != FORMAT:
         raise DatasetError(f"{path}: not an S2A2 dataset (format {meta.get('format')})")
-    if meta.get("version") != VERSION:
-        raise DatasetError(f"{path}: format version {meta.get('version')}, expected {VERSION}")
+    if meta.get("version") not in READABLE_VERSIONS:
+        why = UNREADABLE_WHY.get(meta.get("version"))
+        raise DatasetError(
+            f"{path}: format version {meta.get('version')}, expected {VERSION} (readable: "
+            f"{', '.join(map(str, READABLE_VERSIONS))}"
+            + (f"; {why}" if why else "")
+            + "); collect it again with this version"
+        )
+    validate_meta(meta, path)
     if task is not None and meta["task"] != task:
         raise DatasetError(f"{path}: dataset of task {meta['task']!r}, but task {task!r} was asked")
     if image_size is not None and meta["image_size"] != image_size:
@@ -130,9 +164,15 @@ def check_settings(meta: dict[str, Any], path: Path, **want: Any) -> None:
             )
 
 
-def new_meta(task: str, image_size: int, audio_rate_hz: int, seed: int) -> dict[str, Any]:
-    """The record of a dataset that holds no episode yet (incomplete, no attempt made)."""
-    return {
+def new_meta(
+    task: str, image_size: int, audio_rate_hz: int, seed: int, frontend: dict | None = None
+) -> dict[str, Any]:
+    """The record of a dataset that holds no episode yet (incomplete, no attempt made).
+
+    ``frontend`` is the record of the front-end config and array geometry the acoustic
+    features are computed with (``s2a2_jax.frontend_record``); stored as ``"frontend"``.
+    """
+    meta = {
         "format": FORMAT,
         "version": VERSION,
         "task": task,
@@ -145,10 +185,19 @@ def new_meta(task: str, image_size: int, audio_rate_hz: int, seed: int) -> dict[
         "n_failed": 0,
         "complete": False,
     }
+    if frontend is not None:
+        meta["frontend"] = frontend
+    return meta
 
 
 def episode_record(
-    index: int, length: int, seed: int, sound_id: int, source_pos_start: list, nbytes: int
+    index: int,
+    length: int,
+    seed: int,
+    sound_id: int,
+    source_pos_start: list,
+    nbytes: int,
+    files: dict[str, dict[str, int]] | None = None,
 ) -> dict[str, Any]:
     """The record of one stored (successful) episode in ``dataset.json``.
 
@@ -159,8 +208,10 @@ def episode_record(
         sound_id: the source's sound.
         source_pos_start: the source's position (m) at the first step, ``[x, y, z]``.
         nbytes: bytes of its folder on disk.
+        files: :func:`file_digest` of every stored file by name (``write_episode`` returns
+            them); verified on load.
     """
-    return {
+    rec = {
         "index": index,
         "length": length,
         "seed": seed,
@@ -170,3 +221,90 @@ def episode_record(
         "source_pos_start": source_pos_start,
         "bytes": nbytes,
     }
+    if files is not None:
+        rec["files"] = files
+    return rec
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def validate_meta(meta: dict[str, Any], path: Path) -> None:
+    """Checks the structure of a ``dataset.json`` record: the keys a reader needs, their types,
+    and the episode records (``index`` an int >= 0, unique; ``length`` an int >= 1; ``files``,
+    when present, a mapping of file name -> ``{"bytes", "crc32"}``).
+
+    Raises:
+        DatasetError: naming ``path``, the key (``episodes[3].length``), what was found and
+            what is allowed.
+    """
+
+    def bad(key: str, found: Any, allowed: str) -> DatasetError:
+        return DatasetError(f"{path}: {key} is {found!r}, expected {allowed}")
+
+    for key, kind, ok in (
+        ("task", "a string", lambda v: isinstance(v, str)),
+        ("image_size", "an integer >= 1", lambda v: _is_int(v) and v >= 1),
+        ("episodes", "a list of episode records", lambda v: isinstance(v, list)),
+    ):
+        if key not in meta:
+            raise DatasetError(f"{path}: missing key {key!r} (expected {kind})")
+        if not ok(meta[key]):
+            raise bad(key, meta[key], kind)
+    for key in ("n_attempts", "n_failed", "seed"):
+        if key in meta and not (_is_int(meta[key]) and meta[key] >= 0):
+            raise bad(key, meta[key], "an integer >= 0")
+    seen: dict[int, int] = {}
+    for i, ep in enumerate(meta["episodes"]):
+        where = f"episodes[{i}]"
+        if not isinstance(ep, dict):
+            raise bad(where, ep, "an episode record (a JSON object)")
+        for key, low in (("index", 0), ("length", 1)):
+            if key not in ep:
+                raise DatasetError(f"{path}: {where} lacks {key!r}")
+            if not (_is_int(ep[key]) and ep[key] >= low):
+                raise bad(f"{where}.{key}", ep[key], f"an integer >= {low}")
+        if ep["index"] in seen:
+            raise DatasetError(
+                f"{path}: {where} repeats episode index {ep['index']} of "
+                f"episodes[{seen[ep['index']]}] (a duplicated record would train twice)"
+            )
+        seen[ep["index"]] = i
+        files = ep.get("files")
+        if files is not None and not (
+            isinstance(files, dict)
+            and all(
+                isinstance(v, dict) and _is_int(v.get("bytes")) and _is_int(v.get("crc32"))
+                for v in files.values()
+            )
+        ):
+            raise bad(f"{where}.files", files, 'a mapping name -> {"bytes": int, "crc32": int}')
+
+
+def check_seed(seed: Any, what: str = "seed") -> int:
+    """``seed`` as an int, checked to be in ``[0, 2**32)``.
+
+    Raises:
+        ValueError: naming the value and the allowed range.
+    """
+    if not _is_int(seed) or not 0 <= seed < SEED_LIMIT:
+        raise ValueError(f"{what} must be an integer in [0, 2**32), got {seed!r}")
+    return int(seed)
+
+
+def file_digest(path: str | os.PathLike) -> dict[str, int]:
+    """``{"bytes": size, "crc32": CRC-32}`` of a file (read in 1 MiB blocks)."""
+    crc, n = 0, 0
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            crc = zlib.crc32(block, crc)
+            n += len(block)
+    return {"bytes": n, "crc32": crc}
+
+
+def episode_set_digest(episodes: list[dict[str, Any]]) -> int:
+    """A CRC-32 of the (index, length) pairs of the episode records, in order: what the
+    normalization statistics were computed over."""
+    pairs = [[int(e["index"]), int(e["length"])] for e in episodes]
+    return zlib.crc32(json.dumps(pairs).encode())

@@ -8,8 +8,10 @@ writes into ``dest``:
   (``model.*``) plus the normalization buffers (``normalizer.*``);
 * ``config.json``: ``{"format" (:data:`twins.FORMAT`), "policy", "config" (the policy config
   dict), "inputs" (name -> shape at batch 1), "noise" (name -> shape), "output", "audio" (the
-  robot front-end config), "geometry" (microphone layout), "checks" (parity figures measured
-  at export)}``;
+  front-end config the policy was trained with), "geometry" (the microphone layout it was
+  trained with; the robot may replace it by its calibration), "frontend" (where that record
+  came from: setup name, source, a note when it was assumed), "checks" (parity figures
+  measured at export)}``;
 * ``norm_stats.json``: the normalization statistics (``{key: {mean, std, min, max}}``);
 * ``policy.pt``: a TorchScript program (``torch.jit.trace`` at batch 1) mapping raw observations
   (+ noise) to the unnormalized action chunk; ``torch.jit.load`` needs no project code;
@@ -21,7 +23,6 @@ as the JAX sampler does from a key, so the torch program given that noise must r
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import shutil
@@ -33,6 +34,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from s2a2_jax.export import guard
 
 EXPORTABLE = ("act", "diffusion", "vqbet", "pi0")
 """Policies with a torch twin."""
@@ -177,10 +180,10 @@ def pi0_time_table(cfg) -> np.ndarray:
 
 def resize_matrices(cfg) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """``jax.image.resize`` (bilinear) as separable matrices for each resizing encoder."""
-    rhw = getattr(cfg, "resize_hw", None)
-    keys = cfg.obs_keys
-    if cfg.name == "vqbet":  # VQ-BeT resizes the camera images only
-        rhw, keys = cfg.encoder_hw, ("rgb",)
+    # Diffusion Policy and VQ-BeT resize the camera images only.
+    rhw, keys = getattr(cfg, "resize_hw", None), ("rgb",)
+    if cfg.name == "vqbet":
+        rhw = cfg.encoder_hw
     out = {}
     if rhw is None:
         return out
@@ -252,27 +255,47 @@ def _config_dict(cfg) -> dict[str, Any]:
     return train.config_to_dict(cfg)
 
 
-def _audio_config(cfg) -> tuple[dict, dict]:
-    """The robot front-end config at the policy's map/spectrogram sizes, and its geometry."""
-    from audio import arrays, frontend
+def policy_frontend(cfg, frontend: dict | None = None) -> dict[str, Any]:
+    """The front-end record an export carries: the one the policy was trained with.
 
-    ac = frontend.AudioConfig.preset("real")
-    ac = dataclasses.replace(
-        ac,
-        map_height=cfg.map_hw[0],
-        map_width=cfg.map_hw[1],
-        spec_height=cfg.spec_hw[0],
-        spec_width=cfg.spec_hw[1],
-    )
-    geo = arrays.real_layout()
-    audio = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(ac).items()}
-    geometry = {
-        "mic_pos": np.asarray(geo.mic_pos).tolist(),
-        "centers": np.asarray(geo.centers).tolist(),
-        "n_arrays": geo.n_arrays,
-        "mics_per_array": geo.mics_per_array,
+    Args:
+        cfg: the policy config.
+        frontend: its training record (``s2a2_jax.frontend_record``: from the dataset, via
+            the checkpoint meta); None: the simulator's defaults at the policy's map size,
+            with a note saying the record was assumed.
+
+    Returns:
+        The record (``audio``, ``geometry``, ``setup``, ``source``, maybe ``note``).
+
+    Raises:
+        ValueError: the record's map or spectrogram size is not the policy's input size, or
+            its map channels are not the policy's (both named).
+    """
+    from s2a2_jax import frontend_record
+
+    if frontend is None:
+        return frontend_record.sim_default(cfg.map_hw[0], source="export (no record)")
+    frontend_record.check(frontend)
+    rec = dict(frontend)
+    audio = rec["audio"]
+    got = {
+        "spatial map": (audio["map_height"], audio["map_width"]),
+        "spectrogram": (audio["spec_height"], audio["spec_width"]),
     }
-    return audio, geometry
+    want = {"spatial map": tuple(cfg.map_hw), "spectrogram": tuple(cfg.spec_hw)}
+    for k in got:
+        if tuple(got[k]) != tuple(want[k]):
+            raise ValueError(
+                f"the training front-end makes {got[k]} px {k}s but the policy takes {want[k]}"
+            )
+    n_arrays = int(rec["geometry"]["n_arrays"])
+    channels = 3 if audio.get("map_variant") == "E" else n_arrays
+    if "spatial_map" in cfg.obs_keys and channels != int(cfg.n_map_channels):
+        raise ValueError(
+            f"the training front-end makes {channels}-channel maps ({n_arrays} arrays, variant "
+            f"{audio.get('map_variant')}) but the policy takes {cfg.n_map_channels}"
+        )
+    return rec
 
 
 def build_program(cfg, model):
@@ -316,7 +339,13 @@ def torch_actions(program, cfg, obs: dict, noise: dict) -> np.ndarray:
 
 
 def export_model(
-    cfg, model, dest: str | os.PathLike, *, onnx: bool = True, check: bool = True
+    cfg,
+    model,
+    dest: str | os.PathLike,
+    *,
+    onnx: bool = True,
+    check: bool = True,
+    frontend: dict | None = None,
 ) -> Path:
     """Writes the export files (see the module docstring) for one NNX policy into ``dest``.
 
@@ -326,9 +355,16 @@ def export_model(
         dest: output folder (created; files are written to a temporary folder first and moved).
         onnx: also write ``policy.onnx`` (skipped with a note in config.json if it fails).
         check: measure torch-vs-JAX parity on random inputs and store it in config.json.
+        frontend: the front-end record the policy was trained with (see
+            :func:`policy_frontend`; None: the simulator's defaults, noted as assumed).
 
     Returns:
         ``dest`` as a Path.
+
+    Raises:
+        ValueError: ``dest`` exists and is not an export (``guard.check_replaceable``), or
+            the parity check failed (``guard.check_parity``: non-finite actions or a
+            difference above ``guard.PARITY_TOL``); nothing is written then.
     """
     import torch
     from safetensors.numpy import save_file
@@ -337,6 +373,7 @@ def export_model(
         raise ValueError(f"cannot export policy {cfg.name!r}: exportable {list(EXPORTABLE)}")
     tw = _twins()
     dest = Path(dest)
+    guard.check_replaceable(dest)  # before the work; nothing the export did not write goes
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=dest.parent))
     prog = build_program(cfg, model)
@@ -359,25 +396,39 @@ def export_model(
     if check:
         ref_j, _ = jax_reference(cfg, model, obs, jax.random.key(1))
         checks["torch_vs_jax_max_abs"] = float(np.max(np.abs(ref_t - ref_j)))
+        try:
+            guard.check_parity(ref_t, ref_j)
+        except ValueError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     onnx_note: dict[str, Any] = {"written": False}
     if onnx:
         onnx_note = _export_onnx(prog, inputs, keys + noise_names, ref_t, tmp / "policy.onnx")
-    meta = export_meta(cfg, onnx=onnx_note, checks=checks)
+    meta = export_meta(cfg, onnx=onnx_note, checks=checks, frontend=frontend)
     (tmp / "config.json").write_text(json.dumps(meta, indent=1))
     stats = cfg.norm_stats.to_dict() if cfg.norm_stats is not None else {}
     (tmp / "norm_stats.json").write_text(json.dumps(stats, indent=1))
+    guard.write_marker(tmp, {"format": tw.FORMAT, "policy": cfg.name})
+    try:  # again: the folder may have changed while the export ran
+        guard.check_replaceable(dest)
+    except ValueError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     if dest.exists():
         shutil.rmtree(dest)
     os.replace(tmp, dest)
     return dest
 
 
-def export_meta(cfg, *, onnx: dict | None = None, checks: dict | None = None) -> dict[str, Any]:
-    """The ``config.json`` content of a policy config (see the module docstring), batch 1."""
+def export_meta(
+    cfg, *, onnx: dict | None = None, checks: dict | None = None, frontend: dict | None = None
+) -> dict[str, Any]:
+    """The ``config.json`` content of a policy config (see the module docstring), batch 1;
+    ``frontend`` as in :func:`export_model`."""
     tw = _twins()
     cdict = _config_dict(cfg)
     shapes = cfg.obs_shapes(1)
-    audio, geometry = _audio_config(cfg)
+    rec = policy_frontend(cfg, frontend)
     return {
         "format": tw.FORMAT,
         "policy": cfg.name,
@@ -386,8 +437,9 @@ def export_meta(cfg, *, onnx: dict | None = None, checks: dict | None = None) ->
         "noise": {n: list(s) for n, s in tw.noise_shapes(cdict, 1).items()},
         "output": [1, cfg.horizon, cfg.d_action],
         "batch_size": 1,
-        "audio": audio,
-        "geometry": geometry,
+        "audio": rec["audio"],
+        "geometry": rec["geometry"],
+        "frontend": {k: v for k, v in rec.items() if k not in ("audio", "geometry")},
         "onnx": onnx if onnx is not None else {"written": False},
         "checks": checks or {},
     }
@@ -466,7 +518,8 @@ def export_run(
         cfg = cfg.with_norm_stats(ckpt.norm_stats)
     _check_weights(cfg, ckpt.model_state["params"], name)
     model = train.restore_model(ckpt, seed_index=0, cfg=cfg)
-    return export_model(cfg, model, dest, onnx=onnx, check=check)
+    frontend = (ckpt.meta or {}).get("frontend")
+    return export_model(cfg, model, dest, onnx=onnx, check=check, frontend=frontend)
 
 
 def _flat_shapes(tree, prefix=()) -> dict[str, tuple[int, ...]]:

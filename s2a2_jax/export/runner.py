@@ -6,20 +6,26 @@ Usage on the robot::
     policy.reset()
     while True:
         action = policy.select_action({
-            "rgb": frames,        # (n_cams, H, W, 3) uint8 (or float in [0, 1])
+            "rgb": frames,        # (n_cams, H, W, 3) uint8/int 0..255 (or float in [0, 1])
             "audio": window,      # (32, 16000) float: the latest 1.0 s, 32 microphones
             "state": state,       # (9,) float
         })                        # -> (d_action,) float32 numpy, robot units
 
 The acoustic features (spatial map, spectrogram) are computed by the JAX front-end
-(``audio.frontend.FrontEnd`` with the ``real`` preset stored in ``config.json``, on the CPU) when
-the condition uses them; ``"audio"`` may be left out of a call to reuse the last features (the
-paper updates audio at 10 Hz while acting at 30 Hz). Precomputed ``"spatial_map"`` /
+(``audio.frontend.FrontEnd`` on the CPU) with exactly the front-end config the policy was trained
+with (``config.json``'s ``"audio"``; asking for another one is an error unless overridden) and
+the training geometry or the rig's calibration (``setup=``) when the condition uses them;
+``"audio"`` may be left out of a call to reuse the last features (the paper updates audio at
+10 Hz while acting at 30 Hz). Precomputed ``"spatial_map"`` /
 ``"spectrogram"`` may be passed instead of ``"audio"``. Only the front-end needs jax: a
 ``baseline`` policy runs with torch alone.
 
 Execution follows the policy: ACT with temporal ensembling predicts a chunk at every call, the
-others plan a chunk and execute ``n_action_steps`` of it (starting at ``exec_start``).
+others plan a chunk and execute ``n_action_steps`` of it (starting at ``exec_start``);
+``chunk_steps=ROBOT_CHUNK_STEPS`` is the paper's robot setting (30 actions per chunk, no
+ensembling). Audio windows may come from an ``audio.capture`` source (:meth:`S2A2Policy.
+attach_source`, :meth:`S2A2Policy.read_audio`); ``s2a2_jax.export.planner`` runs the 30 Hz loop
+with the next chunk planned on a worker thread.
 
 CPU latency (``benchmarks/export_latency.py`` measures it): torch's OpenMP threads busy-wait at
 every operator's barrier by default; when a core is busy (the robot's other processes, the JAX
@@ -45,35 +51,91 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from policies import compat  # noqa: E402 - stdlib only (no jax)
+from s2a2_jax import frontend_record  # noqa: E402 - numpy only (no jax)
+from s2a2_jax.export import inputs  # noqa: E402 - numpy only
 from s2a2_jax.export import twins as tw  # noqa: E402
 
 ACOUSTIC_KEYS = ("spatial_map", "spectrogram")
+#: The paper's robot setting for ACT: no temporal ensembling, 30 actions executed per chunk
+#: (``chunk_steps=ROBOT_CHUNK_STEPS``).
+ROBOT_CHUNK_STEPS = 30
+
+
+def resolve_device(device: str) -> str:
+    """``"auto"``: ``"cuda"`` when torch sees a GPU, else ``"cpu"``; other names unchanged."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
 
 
 class S2A2Policy:
-    """A loaded export folder; see the module docstring."""
+    """A loaded export folder; see the module docstring.
+
+    Args:
+        meta: the folder's :func:`read_meta`.
+        program: the torch program (raw observations + noise -> action chunk).
+        device: torch device of the program (``"auto"``: CUDA when present).
+        seed: seed of the sampler noise.
+        frontend_device: JAX platform of the audio front-end (``"auto"``: JAX's default).
+        frontend: the front-end asked for: None (the policy's training front-end, from
+            ``meta["audio"]``), a preset name (``"sim"``, ``"real"``; at the policy's map and
+            spectrogram sizes), an ``audio.frontend.AudioConfig`` or its dict. Anything but the
+            training front-end is a ValueError naming both configs and the differing fields,
+            unless ``allow_frontend_mismatch``.
+        setup: the rig's calibration (an ``audio.calibration.Setup``, a setup file or a
+            shipped setup's name): replaces the training geometry (array positions, rotations,
+            microphone order), never the front-end config. Its array counts and rate must be
+            the policy's.
+        allow_frontend_mismatch: run a front-end other than the training one (warns).
+        chunk_steps: execute this many actions of each planned chunk (from ``exec_start``)
+            instead of the policy's own execution (ACT: no temporal ensembling then);
+            :data:`ROBOT_CHUNK_STEPS` is the paper's robot setting.
+    """
 
     def __init__(
-        self, meta: dict, program, device: str = "cpu", seed: int = 0, frontend_device="cpu"
+        self,
+        meta: dict,
+        program,
+        device: str = "cpu",
+        seed: int = 0,
+        frontend_device="cpu",
+        *,
+        frontend=None,
+        setup=None,
+        allow_frontend_mismatch: bool = False,
+        chunk_steps: int | None = None,
     ):
         self.meta = meta
         self.cfg = meta["config"]
         self.keys = [k for k in tw.OBS_KEY_ORDER if k in tw.obs_keys(self.cfg)]
         self.noise_shapes = {k: tuple(v) for k, v in meta["noise"].items()}
-        self.device = torch.device(device)
+        self.device = torch.device(resolve_device(device))
         self.program = program.to(self.device) if hasattr(program, "to") else program
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
         self.history = tw.ObsHistory(int(self.cfg["n_obs_steps"]))
         coeff = self.cfg.get("temporal_ensemble_coeff")
         self.ensembler = None
-        if self.cfg["policy"] == "act" and coeff is not None:
-            self.ensembler = tw.TemporalEnsembler(int(self.cfg["horizon"]), float(coeff))
-        self.queue = tw.ActionQueue(int(self.cfg["n_action_steps"]), int(self.cfg["exec_start"]))
+        horizon, start = int(self.cfg["horizon"]), int(self.cfg["exec_start"])
+        if chunk_steps is None:
+            if self.cfg["policy"] == "act" and coeff is not None:
+                self.ensembler = tw.TemporalEnsembler(horizon, float(coeff))
+            chunk_steps = int(self.cfg["n_action_steps"])
+        elif not 1 <= int(chunk_steps) <= horizon - start:
+            raise ValueError(
+                f"chunk_steps={chunk_steps} must be in 1..{horizon - start} (horizon {horizon} "
+                f"minus exec_start {start} of this {self.cfg['policy']} policy)"
+            )
+        self.chunk_steps = int(chunk_steps)
+        self.queue = tw.ActionQueue(self.chunk_steps, start)
+        self.audio, self.geometry = resolve_frontend(
+            meta, frontend, setup, allow_mismatch=allow_frontend_mismatch
+        )
+        self.source = None
         self._frontend = None
         self._fe_state = None
         self._features: dict[str, np.ndarray] = {}
         if any(k in self.keys for k in ACOUSTIC_KEYS):
-            self._frontend = _JaxFrontEnd(meta["audio"], meta["geometry"], frontend_device)
+            self._frontend = _JaxFrontEnd(self.audio, self.geometry, frontend_device)
         self.reset()
 
     @classmethod
@@ -87,12 +149,20 @@ class S2A2Policy:
         optimize: bool = True,
         warmup: bool = True,
         frontend_device: str = "cpu",
+        frontend=None,
+        setup=None,
+        allow_frontend_mismatch: bool = False,
+        chunk_steps: int | None = None,
     ):
         """Loads ``policy.pt`` and ``config.json`` from an export folder.
 
+        ``frontend``, ``setup``, ``allow_frontend_mismatch`` and ``chunk_steps`` are those of
+        :class:`S2A2Policy` (the front-end is checked before the program is loaded).
+
         Args:
             directory: the folder ``export_run`` wrote.
-            device: torch device for the policy (``"cpu"`` or ``"cuda"``).
+            device: torch device for the policy (``"cpu"``, ``"cuda"``, ``"auto"``: CUDA when
+                present).
             seed: seed of the sampler noise.
             threads: torch intra-op threads (process-wide ``torch.set_num_threads``); None
                 keeps torch's setting (one per core).
@@ -110,6 +180,8 @@ class S2A2Policy:
                 raise ValueError(f"threads must be >= 1 or None, got {threads}")
             torch.set_num_threads(int(threads))
         meta = read_meta(d)
+        resolve_frontend(meta, frontend, setup, allow_mismatch=allow_frontend_mismatch)
+        device = resolve_device(device)
         dev = torch.device(device)
         example = _example_inputs(meta, dev)
         if dev.type == "cpu":
@@ -118,7 +190,17 @@ class S2A2Policy:
                 program = _optimized(program, example)
         else:  # the CPU trace bakes in CPU tensor constants: re-trace the twin on the device
             program = _trace_on_device(d, meta, dev, example)
-        pol = cls(meta, program, device=device, seed=seed, frontend_device=frontend_device)
+        pol = cls(
+            meta,
+            program,
+            device=device,
+            seed=seed,
+            frontend_device=frontend_device,
+            frontend=frontend,
+            setup=setup,
+            allow_frontend_mismatch=allow_frontend_mismatch,
+            chunk_steps=chunk_steps,
+        )
         if warmup:
             pol.warmup(example)
         return pol
@@ -147,11 +229,64 @@ class S2A2Policy:
             self._fe_state = self._frontend.init()
 
     # ------------------------------------------------------------------------------------
+    @property
+    def frontend_config(self):
+        """The ``audio.frontend.AudioConfig`` the runner computes features with (None when the
+        condition uses no acoustic feature)."""
+        return None if self._frontend is None else self._frontend.config
+
+    def update_audio(self, window) -> dict[str, np.ndarray]:
+        """Computes the acoustic features of one window and holds them for the next actions.
+
+        Args:
+            window: (n_mics, n_samples) float, the front-end's microphone order (a source's
+                window; see ``audio.capture``).
+
+        Returns:
+            ``{"spatial_map": (H, W, C), "spectrogram": (H, W)}`` float32 (``{}`` for a
+            condition without acoustic features).
+        """
+        if self._frontend is None:
+            return {}
+        window = inputs.check_input("audio", window)
+        self._fe_state, feats = self._frontend.update(self._fe_state, window)
+        self._features = {k: feats[k] for k in ACOUSTIC_KEYS}
+        return self._features
+
+    def attach_source(self, source) -> None:
+        """Takes audio windows from ``source`` (``audio.capture.LiveSource`` or
+        ``audio.replay.FileSource``) in :meth:`read_audio`.
+
+        Raises:
+            ValueError: the source's windows are not the front-end's (rate, length or number
+                of microphones; names both).
+        """
+        if self._frontend is not None:
+            source.check_config(self._frontend.config)
+            if source.n_mics != self._frontend.n_mics:
+                raise ValueError(
+                    f"source gives {source.n_mics} microphones; the policy's front-end takes "
+                    f"{self._frontend.n_mics}"
+                )
+        self.source = source
+
+    def read_audio(self, timeout_s: float | None = None) -> float:
+        """Reads the next window of the attached source (``source.read_window``: waits for
+        the next hop) and updates the features; returns the window's timestamp (s).
+
+        Raises:
+            ValueError: no source attached. EOFError: a replay has ended.
+        """
+        if self.source is None:
+            raise ValueError("no audio source attached (call attach_source first)")
+        window, t_s = self.source.read_window(timeout_s)
+        self.update_audio(window)
+        return t_s
+
     def _single_obs(self, obs: dict) -> dict[str, torch.Tensor]:
         out = {}
         if self._frontend is not None and "audio" in obs:
-            self._fe_state, feats = self._frontend.update(self._fe_state, obs["audio"])
-            self._features = {k: feats[k] for k in ACOUSTIC_KEYS}
+            self.update_audio(obs["audio"])
         for k in self.keys:
             if k in obs:
                 x = np.asarray(obs[k])
@@ -163,8 +298,7 @@ class S2A2Policy:
                     f"observation lacks {need}, which condition {self.cfg['condition']!r} needs; "
                     f"got keys {sorted(obs)}"
                 )
-            if k == "rgb" and x.dtype == np.uint8:
-                x = x.astype(np.float32) / 255.0
+            x = inputs.check_input(k, x)  # dtype, finiteness, camera range; float32
             want = tuple(self.meta["inputs"][k][2:])
             if tuple(x.shape) != want:
                 raise ValueError(f"obs[{k!r}] has shape {tuple(x.shape)}, expected {want}")
@@ -183,6 +317,12 @@ class S2A2Policy:
         inputs = [hist[k].to(self.device) for k in self.keys] + list(noise)
         with torch.no_grad():
             return self.program(*inputs).float().cpu()
+
+    def observe(self, obs: dict) -> dict[str, torch.Tensor]:
+        """Pushes one time step of raw observations into the history (features from
+        ``obs["audio"]`` when given, else the held ones); returns the history
+        ``{key: (1, T_obs, ...)}`` a chunk is planned from (see :meth:`predict_chunk`)."""
+        return self.history.push(self._single_obs(obs))
 
     def select_action(self, obs: dict) -> np.ndarray:
         """The next action (d_action,) float32 for one time step of raw observations."""
@@ -274,6 +414,77 @@ def _trace_on_device(d: Path, meta: dict, device: torch.device, example=None):
         return torch.jit.freeze(torch.jit.trace(prog, example, check_trace=False))
 
 
+def resolve_frontend(
+    meta: dict, frontend=None, setup=None, *, allow_mismatch: bool = False
+) -> tuple[dict, dict]:
+    """The front-end config and geometry (record dicts) a runner of ``meta`` computes with.
+
+    Args:
+        meta: an export folder's ``config.json``.
+        frontend, setup: as in :class:`S2A2Policy`.
+        allow_mismatch: accept a requested front-end other than the training one (warns).
+
+    Returns:
+        ``(audio, geometry)``: the record dicts (``s2a2_jax.frontend_record``).
+
+    Raises:
+        ValueError: the requested front-end differs from the training one (both named, with the
+            differing fields) and ``allow_mismatch`` is False; a setup whose array counts or
+            rate differ from the training geometry's.
+    """
+    trained = meta["audio"]
+    audio = trained
+    if frontend is not None:
+        name, requested = _requested_audio(frontend, trained)
+        trained_name = f"training ({frontend_record.preset_name(trained)})"
+        diff = frontend_record.check_same_frontend(
+            requested,
+            trained,
+            allow_mismatch=allow_mismatch,
+            requested_name=f"requested ({name})",
+            trained_name=trained_name,
+        )
+        if diff:
+            warnings.warn(
+                f"running the {name} front-end on a policy trained with the {trained_name} "
+                f"front-end (differing fields {sorted(diff)}), as asked",
+                stacklevel=3,
+            )
+        audio = requested
+    geometry = meta["geometry"]
+    if setup is not None:
+        from audio import calibration
+
+        if not isinstance(setup, calibration.Setup):
+            setup = calibration.load_setup(setup)
+        g = setup.geometry
+        for what, got, want in (
+            ("n_arrays", g.n_arrays, int(geometry["n_arrays"])),
+            ("mics_per_array", g.mics_per_array, int(geometry["mics_per_array"])),
+            ("fs_hz", setup.fs_hz, int(audio["fs_hz"])),
+        ):
+            if got != want:
+                raise ValueError(
+                    f"setup {setup.name!r} has {what}={got}; the policy was trained with {want}"
+                )
+        geometry = frontend_record.geometry_dict(g)
+    return audio, geometry
+
+
+def _requested_audio(frontend, trained: dict) -> tuple[str, dict]:
+    """``(name, audio dict)`` of a requested front-end (preset name, AudioConfig or dict);
+    a preset takes the training map and spectrogram sizes."""
+    if isinstance(frontend, str):
+        from audio import frontend as fe_lib
+
+        sizes = {k: trained[k] for k in ("map_height", "map_width", "spec_height", "spec_width")}
+        cfg = fe_lib.AudioConfig.preset(frontend)
+        return f"'{frontend}' preset", {**frontend_record.audio_dict(cfg), **sizes}
+    if isinstance(frontend, dict):
+        return "given", dict(frontend)
+    return "given", frontend_record.audio_dict(frontend)
+
+
 class _JaxFrontEnd:
     """The JAX audio front-end, jitted once on ``platform``'s first device (default the CPU);
     imported only when a condition needs it."""
@@ -281,24 +492,20 @@ class _JaxFrontEnd:
     def __init__(self, audio: dict, geometry: dict, platform: str = "cpu"):
         import jax
 
-        from audio import arrays, frontend
+        from audio import frontend
 
-        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in audio.items()}
-        self.config = frontend.AudioConfig(**kw)
-        geo = arrays.ArrayGeometry(
-            mic_pos=np.asarray(geometry["mic_pos"]),
-            centers=np.asarray(geometry["centers"]),
-            n_arrays=int(geometry["n_arrays"]),
-            mics_per_array=int(geometry["mics_per_array"]),
-        )
+        self.config = frontend_record.audio_config(audio)
+        geo = frontend_record.geometry(geometry)
         self.fe = frontend.FrontEnd(self.config, geo)
+        if platform == "auto":
+            platform = jax.default_backend()
         try:
             self._dev = jax.devices(platform)[0]
         except RuntimeError as e:
             raise ValueError(f"frontend_device {platform!r} has no JAX device: {e}") from e
         self.device = f"{self._dev.platform}:{self._dev.device_kind}"
         self._update = jax.jit(self.fe.update)
-        self._n_mics = geo.n_mics
+        self.n_mics = geo.n_mics
 
     def init(self):
         import jax
@@ -307,7 +514,7 @@ class _JaxFrontEnd:
 
     def zero_window(self) -> np.ndarray:
         """A silent (32, n_samples) window (for warm-up)."""
-        return np.zeros((self._n_mics, self.config.n_samples), np.float32)
+        return np.zeros((self.n_mics, self.config.n_samples), np.float32)
 
     def update(self, state, window):
         import jax

@@ -15,6 +15,8 @@ The modules, bottom up:
 * :mod:`~s2a2_jax.train.checkpoint`: orbax checkpoints; :func:`load_checkpoint` reads one back
   with nothing but its files, :func:`restore_model` rebuilds the NNX model.
 * :mod:`~s2a2_jax.train.stream`: positioning the batch stream for exact resume.
+* :mod:`~s2a2_jax.train.validation`: the jitted held-out loss and per-dimension open-loop
+  action error of every seed, the trainer's validation hook.
 * :mod:`~s2a2_jax.train.trainer`: :class:`Trainer` and :func:`train`, the loop.
 
 The names below are the API the rest of the project uses; everything else is imported from

@@ -24,7 +24,7 @@ from flax import nnx
 
 from policies import compat
 from s2a2_jax.train.configio import config_from_dict, to_jsonable
-from s2a2_jax.train.step import TrainState, unstack_seed
+from s2a2_jax.train.step import TrainState, tree_all_finite, unstack_seed
 
 FORMAT = "s2a2-trainer-2"
 """Checkpoint format tag stored in every checkpoint's meta JSON."""
@@ -154,6 +154,11 @@ def save_checkpoint(
             ``saved_at_unix_s`` are added.
     """
     ocp = _ocp()
+    if not bool(jax.device_get(tree_all_finite(state.params))):
+        raise ValueError(
+            f"refusing to save checkpoint {step} in {mgr.directory}: its parameters hold "
+            "NaN/Inf (the run diverged; the earlier checkpoints are the good ones)"
+        )
     stored = to_jsonable(dict(meta))
     stored.update(
         format=FORMAT,
@@ -309,17 +314,120 @@ def load_checkpoint(
 
     Raises:
         FileNotFoundError: no checkpoint there.
+        CheckpointDamagedError: the step asked for is damaged, or (no step given) every one is;
+            with no step given, a damaged latest checkpoint falls back to the newest intact
+            one with a warning naming the damaged step.
         ValueError: not a checkpoint of this format, or a bad seed_index.
     """
-    ocp = _ocp()
     directory, dir_step = _resolve_checkpoint_dir(path)
     if not directory.is_dir():
         raise FileNotFoundError(f"no checkpoint directory at {directory}")
+    if step is None and dir_step is None:
+        # The latest intact one: a damaged newer checkpoint is skipped with a warning.
+        mgr = checkpoint_manager(directory, create=False)
+        try:
+            steps = sorted(mgr.all_steps(), reverse=True)
+        finally:
+            mgr.close()
+        if not steps:
+            raise FileNotFoundError(f"no checkpoint in {directory}")
+        return newest_intact(
+            directory, steps, lambda s: _load_step(directory, s, seed_index), stacklevel=3
+        )
+    return _load_step(directory, dir_step if step is None else step, seed_index)
+
+
+class CheckpointDamagedError(ValueError):
+    """A checkpoint's files cannot be read back (truncated, corrupted, missing items) or its
+    parameters are not finite."""
+
+
+def newest_intact(directory: Path, steps: Sequence[int], load, stacklevel: int = 2):
+    """``load(step)`` of the first of ``steps`` (newest first) that loads.
+
+    A step whose load raises anything but one of this package's deliberate ``ValueError``
+    checks (another config, other seeds, an older format for resuming) counts as damaged: a
+    warning names it and the cause, and the next older step is tried.
+
+    Raises:
+        CheckpointDamagedError: every step is damaged (names each with its cause).
+        ValueError: a mismatch (not damage) of some step, raised as is.
+    """
+    causes = []
+    for step in steps:
+        try:
+            return load(step)
+        except CheckpointDamagedError as e:
+            cause = str(e)
+        except (ValueError, FileNotFoundError) as e:
+            if not _is_damage(e):
+                raise
+            cause = f"{type(e).__name__}: {e}"
+        except Exception as e:  # noqa: BLE001 - orbax/tensorstore raise many types on damage
+            cause = f"{type(e).__name__}: {e}"
+        cause = cause.strip().splitlines()[0][:300] if cause.strip() else "unreadable"
+        causes.append(f"step {step}: {cause}")
+        warnings.warn(
+            f"checkpoint {directory}/{step} is damaged ({cause}); trying the previous one",
+            stacklevel=stacklevel,
+        )
+    raise CheckpointDamagedError(
+        f"no intact checkpoint in {directory}: "
+        + "; ".join(causes)
+        + " (retrain with --overwrite, or restore the folder from a copy)"
+    )
+
+
+def resume_newest_intact(mgr, restore) -> tuple[int, Any]:
+    """``(step, restore(step))`` of the newest checkpoint of ``mgr`` that restores, for a run
+    that continues training (see :func:`newest_intact` for what counts as damaged).
+
+    Each damaged newer step folder is renamed ``damaged-<step>`` beside the others (kept for
+    inspection, never deleted; orbax ignores it), so the resumed run saves its next
+    checkpoints again instead of being shadowed by a newer damaged step.
+
+    Raises:
+        CheckpointDamagedError: no step restores.
+    """
+    directory = Path(mgr.directory)
+    steps = sorted(mgr.all_steps(), reverse=True)
+    out = newest_intact(directory, steps, lambda s: (s, restore(s)), stacklevel=4)
+    for s in steps:
+        if s <= out[0]:
+            break
+        aside = directory / f"damaged-{s}"
+        n = 1
+        while aside.exists():
+            aside, n = directory / f"damaged-{s}-{n}", n + 1
+        os.replace(directory / str(s), aside)
+    mgr.reload()
+    return out
+
+
+def _is_damage(e: Exception) -> bool:
+    """Whether a ValueError/FileNotFoundError came from reading the files, not from this
+    package's deliberate checks of seeds, configs and formats (recognized by their words)."""
+    msg = str(e)
+    deliberate = ("different policy config", "trained with seeds", "resuming training needs")
+    return not any(d in msg for d in deliberate)
+
+
+def _check_finite_params(model_state: Mapping, where: str) -> None:
+    bad = [
+        jax.tree_util.keystr(path)
+        for path, x in jax.tree_util.tree_leaves_with_path(model_state.get("params", {}))
+        if np.issubdtype(np.asarray(x).dtype, np.inexact) and not np.isfinite(x).all()
+    ]
+    if bad:
+        raise CheckpointDamagedError(f"{where}: parameters hold NaN/Inf ({bad[:3]})")
+
+
+def _load_step(directory: Path, step: int | None, seed_index: int | None) -> Checkpoint:
+    """:func:`load_checkpoint` of one given step."""
+    ocp = _ocp()
     mgr = checkpoint_manager(directory, create=False)
     try:
         steps = mgr.all_steps()
-        if step is None:
-            step = dir_step if dir_step is not None else mgr.latest_step()
         if step is None or step not in steps:
             raise FileNotFoundError(
                 f"no checkpoint for step {step} in {directory}; available steps: {sorted(steps)}"
@@ -338,6 +446,7 @@ def load_checkpoint(
     model_state = jax.tree.map(np.asarray, dict(restored["model"]))
     for k in ("params", "rest"):
         model_state.setdefault(k, {})
+    _check_finite_params(model_state, f"{directory}/{step}")
     if seed_index is not None:
         n = len(meta["seeds"])
         if not 0 <= seed_index < n:

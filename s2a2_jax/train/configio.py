@@ -101,4 +101,6 @@ def config_from_dict(d: Mapping[str, Any], cls: type | None = None) -> Any:
         if k not in fields:
             raise ValueError(f"field {k!r} of the stored config is not a field of {cls.__name__}")
         kw[k] = _from_jsonable(v, getattr(template, k), k)
+    if "map_norm" in fields and "map_norm" not in d:
+        kw["map_norm"] = "identity"  # saved before the field existed: trained on the raw map
     return cls(**kw)

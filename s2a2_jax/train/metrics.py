@@ -102,6 +102,7 @@ class MetricsLogger:
         elif resume_step is None and self.path.exists():
             self.path.unlink()
         self._f = open(self.path, "a")  # noqa: SIM115 (kept open for the run)
+        self.tracker = Tracker.from_env(self.run_dir, resume=resume_step is not None)
         if tensorboard:
             writer = _summary_writer_class()
             self._tb = {
@@ -153,6 +154,9 @@ class MetricsLogger:
                     rec[k] = to_jsonable(x)
             rec.update(extra or {})
             self._f.write(json.dumps(rec, allow_nan=True) + "\n")
+            if self.tracker is not None:
+                nums = {f"{kind}/{k}/seed_{s}": v for k, v in rec.items() if _is_metric(k, v)}
+                self.tracker.log(nums, int(step))
         self._f.flush()
 
     def _writer(self, seed: int | None) -> Any:
@@ -201,6 +205,139 @@ class MetricsLogger:
             self._f.close()
             for w in self._tb.values():
                 w.close()
+            if self.tracker is not None:
+                self.tracker.finish()
+
+
+def _is_metric(key: str, value: Any) -> bool:
+    return key not in ("step", "seed") and isinstance(value, float)
+
+
+#: Environment variable choosing an experiment tracker for :class:`MetricsLogger`.
+TRACKER_ENV = "S2A2_TRACKER"
+
+
+class Tracker:
+    """An optional experiment tracker beside ``metrics.jsonl`` and TensorBoard: ``trackio``
+    (local-first) or ``wandb`` in offline mode, chosen by ``$S2A2_TRACKER``. The run id is kept
+    in ``<run>/tracker.json``, so a resumed run continues the same tracked run.
+
+    Args:
+        backend: ``"trackio"`` or ``"wandb"``.
+        run_dir: the run folder (its name is the tracked run's name).
+        resume: continue the run id stored in ``tracker.json`` (else a new id is stored).
+
+    Raises:
+        ValueError: an unknown backend.
+        ImportError: the backend's package is not installed.
+    """
+
+    BACKENDS = ("trackio", "wandb")
+
+    def __init__(self, backend: str, run_dir: Path, resume: bool = False):
+        import uuid
+
+        from s2a2_jax.vocab import check_choice
+
+        self.backend = check_choice("tracker", backend, self.BACKENDS)
+        path = Path(run_dir) / "tracker.json"
+        rec = json.loads(path.read_text()) if resume and path.is_file() else {}
+        if rec.get("backend") != backend:
+            rec = {"backend": backend, "run_id": uuid.uuid4().hex[:12], "name": Path(run_dir).name}
+            path.write_text(json.dumps(rec))
+        self.run_id = rec["run_id"]
+        if backend == "wandb":
+            import wandb
+
+            self._run = wandb.init(
+                project="s2a2-jax",
+                name=rec["name"],
+                id=self.run_id,
+                resume="allow",
+                mode="offline",
+                dir=str(run_dir),
+            )
+            self._log = self._run.log
+        else:
+            import trackio
+
+            trackio.init(project="s2a2-jax", name=f"{rec['name']}-{self.run_id}", resume="allow")
+            self._run = trackio
+            self._log = trackio.log
+
+    @classmethod
+    def from_env(cls, run_dir: Path, resume: bool = False) -> Tracker | None:
+        """The tracker ``$S2A2_TRACKER`` asks for, or None when it is unset or empty."""
+        backend = os.environ.get(TRACKER_ENV, "").strip()
+        return cls(backend, run_dir, resume) if backend else None
+
+    def log(self, metrics: Mapping[str, float], step: int) -> None:
+        if metrics:
+            self._log(dict(metrics), step=step)
+
+    def finish(self) -> None:
+        self._run.finish()
+
+
+def frame_grid(frames: np.ndarray, n: int = 16, cols: int = 4) -> np.ndarray:
+    """(T, H, W, 3) uint8 -> one (rows H, cols W, 3) image of ``n`` evenly spaced frames (a video
+    shown as a still where TensorBoard cannot encode videos)."""
+    frames = np.asarray(frames)
+    idx = np.unique(np.linspace(0, len(frames) - 1, min(n, len(frames))).round().astype(int))
+    pick = list(frames[idx])
+    while len(pick) % cols:
+        pick.append(np.zeros_like(pick[0]))
+    rows = [np.concatenate(pick[i : i + cols], axis=1) for i in range(0, len(pick), cols)]
+    return np.concatenate(rows, axis=0)
+
+
+def write_media(
+    run_dir: str | os.PathLike,
+    seed: int,
+    step: int,
+    *,
+    images: Mapping[str, Any] | None = None,
+    videos: Mapping[str, np.ndarray] | None = None,
+    histograms: Mapping[str, Any] | None = None,
+    fps: int = 30,
+) -> None:
+    """Writes one evaluation's media to TensorBoard, beside the training scalars of ``seed``
+    (``run_dir/tb/seed_<seed>``, in an event file of its own).
+
+    Args:
+        run_dir: the run folder.
+        seed: the seed whose TensorBoard run gets the media.
+        step: the checkpoint's step.
+        images: ``{tag: (H, W) or (H, W, 3)}`` (as :meth:`MetricsLogger.images`).
+        videos: ``{tag: (T, H, W, 3) uint8}``: a TensorBoard video when moviepy is installed,
+            else a still grid of 16 frames (:func:`frame_grid`) under ``<tag>_frames``.
+        histograms: ``{tag: values}`` (NaN/Inf dropped).
+        fps: frame rate of the videos.
+    """
+    if jax.process_index() != 0:
+        return
+    writer = _summary_writer_class()(
+        logdir=str(Path(run_dir) / "tb" / f"seed_{seed}"),
+        filename_suffix=f".media.{os.getpid()}.{next(_FILE_NUMBER)}",
+    )
+    try:
+        for name, image in (images or {}).items():
+            writer.add_image(name, _as_uint8_image(name, image), int(step), dataformats="HWC")
+        for name, clip in (videos or {}).items():
+            clip = np.asarray(clip, np.uint8)
+            try:
+                import moviepy  # noqa: F401  (tensorboardX encodes videos with it)
+
+                writer.add_video(name, clip[None], int(step), fps=fps, dataformats="NTHWC")
+            except ImportError:
+                writer.add_image(f"{name}_frames", frame_grid(clip), int(step), dataformats="HWC")
+        for name, values in (histograms or {}).items():
+            a = np.asarray(values, np.float64).reshape(-1)
+            a = a[np.isfinite(a)]
+            if a.size:
+                writer.add_histogram(name, a, int(step))
+    finally:
+        writer.close()
 
 
 def progress_bar(enabled: bool):

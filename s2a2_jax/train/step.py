@@ -37,8 +37,8 @@ class TrainState:
         rest: ``nnx.State`` of every other variable (frozen BatchNorm buffers, running
             BatchNorm statistics, RNG state): carried through the loss, never optimized.
         step: int32 (), optimizer steps completed.
-        nonfinite_step: int32 (), the first 1-based step whose loss or gradient norm was NaN or
-            Inf, or -1 if none so far.
+        nonfinite_step: int32 (), the first 1-based step whose loss, gradient norm or updated
+            parameters were NaN or Inf, or -1 if none so far.
     """
 
     params: Any
@@ -48,7 +48,7 @@ class TrainState:
 
 
 class NonFiniteLossError(RuntimeError):
-    """Raised when a loss or gradient norm became NaN/Inf.
+    """Raised when a loss, gradient norm or updated parameter became NaN/Inf.
 
     Attributes:
         step: the 1-based training step whose loss or gradient norm was NaN/Inf.
@@ -87,7 +87,7 @@ def raise_if_nonfinite(
         else "no checkpoint was written before it"
     )
     raise NonFiniteLossError(
-        f"loss or gradient became NaN/Inf at training step {int(bad[i])} (seed "
+        f"loss, gradient or parameters became NaN/Inf at training step {int(bad[i])} (seed "
         f"{seeds[i]}); stopping; {where}",
         step=int(bad[i]),
         seed=seeds[i],
@@ -165,6 +165,13 @@ def phase_bounds(phases: Sequence[Phase], num_steps: int) -> list[tuple[int, int
     return bounds
 
 
+def run_steps(phases: Sequence[Phase], last_phase_steps: int) -> int:
+    """Optimizer steps of a run whose last phase (the policy) trains ``last_phase_steps``:
+    every earlier phase on its own budget first (VQ-BeT: its VQ-VAE steps, then the run's
+    ``--steps`` for the policy, as the paper counts them)."""
+    return sum(int(p.steps or 0) for p in phases[:-1]) + int(last_phase_steps)
+
+
 def preprocess_batch(cfg: Any, batch: Mapping[str, Any], normalize: bool) -> dict[str, Any]:
     """Device-side batch preparation (jittable): uint8 ``rgb`` -> float32 in [0, 1], other
     low-precision floats -> float32, then ``policies.base.normalize_batch`` with the config's
@@ -202,7 +209,7 @@ def make_train_step(
     The model is ``nnx.merge(graphdef, state.params, state.rest)``; ``model.loss(batch, key)``
     (``phase=phase`` added when given) returns ``(loss, metrics)``; gradients are taken with
     respect to ``state.params`` only; variables in ``state.rest`` that the loss mutates (running
-    BatchNorm statistics) come back updated. A NaN/Inf loss or gradient norm sets
+    BatchNorm statistics) come back updated. A NaN/Inf loss, gradient norm or parameter sets
     ``nonfinite_step`` (the step still runs; the caller stops the run).
 
     Args:
@@ -238,7 +245,9 @@ def make_train_step(
         grad_norm = optax.tree.norm(grads)
         updates, opt_state = tx.update(grads, opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        # The updated parameters too: a finite gradient can still overflow them (a huge
+        # learning rate), and a checkpoint of them must never be called good.
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & tree_all_finite(params)
         first_bad = jnp.where(
             (state.nonfinite_step < 0) & ~finite, state.step + 1, state.nonfinite_step
         )
@@ -256,6 +265,17 @@ def make_train_step(
         return new_state, opt_state, out
 
     return jax.jit(step, donate_argnums=(0, 1)) if jit else step
+
+
+def tree_all_finite(tree: Any) -> jax.Array:
+    """bool (): whether every floating-point leaf of ``tree`` is finite everywhere
+    (jittable; integer and key leaves count as finite)."""
+    ok = [
+        jnp.all(jnp.isfinite(x))
+        for x in jax.tree.leaves(tree)
+        if jnp.issubdtype(jnp.asarray(x).dtype, jnp.inexact)
+    ]
+    return jnp.all(jnp.stack(ok)) if ok else jnp.asarray(True)
 
 
 def make_multi_seed_step(one: Callable, *, n_seeds: int, per_seed_batch: bool) -> Callable:

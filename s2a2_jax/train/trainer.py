@@ -152,6 +152,9 @@ class Trainer:
         eval_fn: ``eval_fn(state, step) -> dict``; ``state`` is the :class:`TrainState` with
             the seed axis (use :meth:`model` or ``step.unstack_seed``); values may be scalars or
             length-S sequences (one per seed). Logged with kind ``"eval"``.
+        validator: a :class:`~s2a2_jax.train.validation.Validator` (held-out loss and action
+            error): called before the first step of a fresh run and after each step it is due
+            at, its results fetched and logged (kind ``"val"``) with the next training metrics.
         norm_stats: normalization statistics to store with the checkpoints (any pytree of
             arrays); default ``cfg.norm_stats.to_dict()`` when the config has them.
         normalize: normalize batches inside the step with ``cfg.norm_stats``; default: when
@@ -165,6 +168,8 @@ class Trainer:
         tensorboard: write TensorBoard event files.
         overwrite: a fresh (not resumed) run deletes checkpoints already in ``run_dir``
             instead of refusing to start.
+        extra_meta: JSON fields added to every checkpoint's meta (e.g. ``"frontend"``, the
+            record of the features the policy is trained on; ``s2a2_jax.frontend_record``).
 
     Raises:
         ValueError: repeated or no seeds, a negative interval, or ``log_every`` or
@@ -182,6 +187,7 @@ class Trainer:
         log_every: int = 50,
         eval_every: int = 0,
         eval_fn: Callable[[TrainState, int], Mapping[str, Any]] | None = None,
+        validator: Any = None,
         norm_stats: Any = None,
         normalize: bool | None = None,
         batch_per_seed: bool = False,
@@ -192,6 +198,7 @@ class Trainer:
         progress: bool = True,
         tensorboard: bool = True,
         overwrite: bool = False,
+        extra_meta: Mapping[str, Any] | None = None,
     ):
         seeds = [int(s) for s in seeds]
         if not seeds or len(set(seeds)) != len(seeds):
@@ -212,6 +219,7 @@ class Trainer:
         self.log_every = log_every
         self.eval_every = eval_every
         self.eval_fn = eval_fn
+        self.validator = validator
         if norm_stats is None and getattr(cfg, "norm_stats", None) is not None:
             norm_stats = cfg.norm_stats.to_dict()
         self.norm_stats = norm_stats
@@ -224,6 +232,7 @@ class Trainer:
         self.progress = progress
         self.tensorboard = tensorboard
         self.overwrite = overwrite
+        self.extra_meta = dict(extra_meta or {})
         self._repl = replicated(self.mesh)
         self._batch_sharding = batch_sharding(self.mesh, batch_per_seed)
         abstract = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
@@ -372,6 +381,7 @@ class Trainer:
             "data_position": data_position,
             "batch_per_seed": self.batch_per_seed,
             "lr_scale": self.lr_scale,
+            **self.extra_meta,
         }
         ckpt_lib.save_checkpoint(
             run.mgr,
@@ -457,8 +467,10 @@ class Trainer:
                 )
             start, phase, position = 0, 0, None
             if resume and mgr is not None and mgr.latest_step() is not None:
-                start = mgr.latest_step()
-                state, opt_state, meta = self._restore(mgr, start, num_steps)
+                # A damaged latest checkpoint falls back to the newest intact one (a warning).
+                start, (state, opt_state, meta) = ckpt_lib.resume_newest_intact(
+                    mgr, lambda s: self._restore(mgr, s, num_steps)
+                )
                 phase, position = int(meta.get("phase", 0)), meta.get("data_position")
             else:
                 state = self.init()
@@ -506,6 +518,8 @@ class Trainer:
                 self.phases[run.phase].name, total=run.num_steps, completed=run.step, info=""
             )
             has_next = run.step < run.num_steps
+            if self.validator is not None and run.step == 0 and has_next:
+                self.validator(run.state, 0, self.phases[0].name, len(self.phases) > 1)
             next_batch = self.device_batch(next(run.stream)) if has_next else None
             while run.step < run.num_steps:
                 if run.step >= run.bounds[run.phase][1]:
@@ -518,6 +532,9 @@ class Trainer:
                 run.pending.append(metrics)
                 run.n_log += 1
                 step, last = run.step, run.step == run.num_steps
+                if self.validator is not None and self.validator.due(step, last):
+                    phase = self.phases[run.phase].name
+                    self.validator(run.state, step, phase, len(self.phases) > 1)
                 due = self.checkpoint_every and step % self.checkpoint_every == 0
                 save_now = run.mgr is not None and (due or last)
                 # The loader position is taken before the prefetch below draws the next batch.
@@ -574,6 +591,8 @@ class Trainer:
                 "elapsed_s": time.perf_counter() - run.t_start,
             }
             run.logger.log("train", run.step, self.phases[run.phase].name, metrics, timing)
+        if self.validator is not None:
+            self.validator.flush(run.logger)
         run.last_metrics = metrics
         run.pending, run.t_log, run.n_log = [], time.perf_counter(), 0
         return metrics

@@ -82,8 +82,14 @@ def test_reset_rules(name):
                 atol=1e-5,
                 err_msg=field,
             )
-        ee = np.r_[d.site("ee").xpos, d.body("hand").xquat, d.qpos[7:9]]
-        np.testing.assert_allclose(np.asarray(s.obs["state"][i]), ee, atol=1e-5)
+        # state: the 9 joint positions (arm, then fingers); ee_pose: the site and hand frame
+        joints = [m.joint(f"joint{j}").qposadr[0] for j in range(1, 8)]
+        fingers = [m.joint(n).qposadr[0] for n in scene.FINGER_JOINT_NAMES]
+        np.testing.assert_allclose(
+            np.asarray(s.obs["state"][i]), d.qpos[joints + fingers], atol=1e-6
+        )
+        ee = np.r_[d.site("ee").xpos, d.body("hand").xquat]
+        np.testing.assert_allclose(np.asarray(s.obs["ee_pose"][i]), ee, atol=1e-5)
 
 
 def _actions(key_seed):
@@ -121,7 +127,7 @@ def test_random_rollout(name):
     for k, v in traj.items():
         assert np.all(np.isfinite(v)), k
     assert np.all(np.isfinite(np.asarray(final.data.qpos)))
-    np.testing.assert_allclose(np.linalg.norm(traj["obs_state"][..., 3:7], axis=-1), 1, atol=1e-4)
+    np.testing.assert_allclose(np.linalg.norm(traj["obs_ee_pose"][..., 3:7], axis=-1), 1, atol=1e-4)
     assert np.all((traj["obs_state"][..., 7:] > -2e-3) & (traj["obs_state"][..., 7:] < 0.042))
     # out-of-limit commands are clipped to the joint limits
     lo, hi = np.asarray(scene.ACTION_LOW), np.asarray(scene.ACTION_HIGH)
@@ -134,7 +140,7 @@ def test_random_rollout(name):
     assert np.ptp(traj["obs_state"][3, 10:], axis=0).max() == 0
     assert np.all(m["error"][:3] == 0) and np.all(np.asarray(final.done[:2]) == 0)
     # the robot moved and nothing was placed by chance
-    assert np.ptp(traj["obs_state"][0, :, :3], axis=0).max() > 0.01
+    assert np.ptp(traj["obs_ee_pose"][0, :, :3], axis=0).max() > 0.01
     assert np.all(m["success"] == 0)
 
 

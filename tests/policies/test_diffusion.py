@@ -142,3 +142,17 @@ def test_unet_shapes_and_param_scale():
     assert 3 * 11.0e6 < n_enc < 3 * 11.3e6, n_enc
     # global conditioning: 2 steps x (9 + 64 x (2 cams + map + spec))
     assert model.global_cond_dim == 2 * (9 + 64 * 4)
+
+
+def test_only_camera_images_are_resized():
+    """The paper resizes only the camera images to 84 px; the acoustic views keep theirs."""
+    from s2a2_jax.export import convert
+
+    cfg = policies.config(
+        "diffusion", preset="ci", condition="s2a2", image_hw=(16, 16), resize_hw=(8, 8)
+    )
+    model = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
+    assert model.encoders["rgb"].resize_hw == (8, 8)
+    assert model.encoders["spatial_map"].resize_hw is None
+    assert model.encoders["spectrogram"].resize_hw is None
+    assert set(convert.resize_matrices(cfg)) == {"encoders.rgb"}

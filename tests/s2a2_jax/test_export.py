@@ -73,6 +73,21 @@ def _make(case, rng):
     return cfg, cfg.create(jax.random.key(0))
 
 
+def _real_record(cfg):
+    """The front-end record of the ``real`` preset and layout at the policy's sizes."""
+    from audio import arrays, frontend
+    from s2a2_jax import frontend_record
+
+    ac = dataclasses.replace(
+        frontend.AudioConfig.preset("real"),
+        map_height=cfg.map_hw[0],
+        map_width=cfg.map_hw[1],
+        spec_height=cfg.spec_hw[0],
+        spec_width=cfg.spec_hw[1],
+    )
+    return frontend_record.make(ac, arrays.real_layout(), "real_rectangle", "test")
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """Every case exported, its JAX reference, and the outputs of policy.pt without jax."""
@@ -81,7 +96,9 @@ def exported(tmp_path_factory):
     out = {}
     for case in CASES:
         cfg, model = _make(case, rng)
-        dest = convert.export_model(cfg, model, root / case, onnx=False, check=False)
+        # act-wo_spat carries the robot's front-end (as if trained on imported demonstrations).
+        fe = _real_record(cfg) if case == "act-wo_spat" else None
+        dest = convert.export_model(cfg, model, root / case, onnx=False, check=False, frontend=fe)
         obs = convert.example_inputs(cfg, 1, seed=11)
         ref, noise = convert.jax_reference(cfg, model, obs, jax.random.key(3))
         inputs = convert._torch_inputs(cfg, obs, noise)

@@ -22,8 +22,15 @@ def test_ci_preset_end_to_end(tmp_path):
     ev = json.loads((run / "eval.json").read_text())
     assert ev["episodes_per_seed"] == 2 and len(ev["episodes"][0]) == 2
     assert 0.0 <= ev["success_rate_mean"] <= 1.0
-    for f in ("loss.png", "eval.gif", "metrics.jsonl", "summary.json", "run_config.json"):
+    for f in ("loss.png", "eval.mp4", "metrics.jsonl", "summary.json", "run_config.json"):
         assert (run / f).is_file(), f
+    # The video has both the frames of the episodes and their microphone mix as sound.
+    from s2a2_jax import video
+
+    probe = video.probe(run / "eval.mp4")
+    assert probe["video"]["codec"] == "h264" and probe["video"]["frames"] > 2
+    assert probe["audio"]["channels"] == 1
+    assert abs(probe["audio"]["duration_s"] - probe["video"]["frames"] / 30) < 0.2
     ds = json.loads((tmp_path / "data" / "localization_32px" / "dataset.json").read_text())
     assert len(ds["episodes"]) == 2 and ds["complete"]
     # A second run finds the dataset complete and resumes training from its last checkpoint.

@@ -100,6 +100,8 @@ def make_normalizer(cfg: dict, stats: dict | None) -> Normalizer:
     modes = {}
     for k in obs_keys(cfg):
         modes[k] = cfg["state_norm"] if k == "state" else cfg["image_norm"]
+        if k == "spatial_map" and cfg.get("map_norm"):
+            modes[k] = cfg["map_norm"]
     modes["actions"] = cfg["action_norm"]
     return Normalizer(modes, stats)
 

@@ -151,7 +151,7 @@ class DiffusionPolicy(nn.Module):
                 cfg["resnet_width"],
                 cfg["n_keypoints"],
                 hw[k],
-                cfg.get("resize_hw"),
+                cfg.get("resize_hw") if k == "rgb" else None,
             )
             feat += 2 * cfg["n_keypoints"] * (cfg["n_cams"] if k == "rgb" else 1)
         self.encoders = nn.ModuleDict(enc)

@@ -73,3 +73,26 @@ def test_prefetch_does_not_stall_behind_a_slow_batch(make_dataset):
     th.join(timeout=30)
     assert not th.is_alive(), f"iterator stalled after {len(got)} batches"
     assert got == list(range(16))
+
+
+def test_one_independent_stream_per_seed(make_dataset):
+    root, _ = make_dataset()
+    ds = data.Dataset(root)
+    keys = ("rgb", "state", "spatial_map")
+    multi = data.Sampler(ds, keys, batch_size=4, n_obs=1, horizon=3, seeds=(5, 6))
+    one = {s: data.Sampler(ds, keys, batch_size=4, n_obs=1, horizon=3, seed=s) for s in (5, 6)}
+    b = multi.batch(2)
+    assert b["obs"]["spatial_map"].shape == (2, 4, 1, 8, 8, 4)
+    assert b["actions"].shape == (2, 4, 3, 9) and b["action_is_pad"].shape == (2, 4, 3)
+    for j, s in enumerate((5, 6)):
+        ref = one[s].batch(2)
+        np.testing.assert_array_equal(b["actions"][j], ref["actions"])
+        np.testing.assert_array_equal(b["obs"]["rgb"][j], ref["obs"]["rgb"])
+    # The seeds see different data (a shared stream would make these equal).
+    assert not np.array_equal(b["actions"][0], b["actions"][1])
+    # Resuming at batch 3 gives what an uninterrupted stream gives there.
+    it = multi.iterate(start=3)
+    np.testing.assert_array_equal(next(it)["actions"], multi.batch(3)["actions"])
+    it.close()
+    with pytest.raises(ValueError, match="distinct"):
+        data.Sampler(ds, keys, batch_size=4, n_obs=1, horizon=3, seeds=(1, 1))

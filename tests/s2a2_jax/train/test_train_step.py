@@ -37,3 +37,24 @@ def test_train_step_trains_params_only_and_updates_batch_stats():
     assert set(metrics) >= {"loss", "l1", "grad_norm", "lr"}
     assert float(metrics["lr"]) == pytest.approx(1e-2)
     assert np.isfinite(float(metrics["loss"]))
+
+
+def test_vqvae_phase_runs_on_its_own_budget():
+    """VQ-BeT's RQ-VAE steps come before the run's --steps, which all go to the policy."""
+    import policies
+    from s2a2_jax.config import RunConfig
+    from s2a2_jax.run import run_steps_of
+    from s2a2_jax.train.step import phase_bounds, phases_of, run_steps
+
+    phases = phases_of(policies.config("vqbet", preset="paper"))
+    assert [p.name for p in phases] == ["vqvae", "policy"] and phases[0].steps == 20_000
+    total = run_steps(phases, 100_000)
+    assert total == 120_000
+    (v0, v1), (p0, p1) = phase_bounds(phases, total)
+    assert (v1 - v0, p1 - p0) == (20_000, 100_000)
+    cfg = RunConfig(preset="ci", policy="vqbet", steps=7).resolve()
+    n_vq = phases_of(cfg.policy_config())[0].steps
+    total, text = run_steps_of(cfg)
+    assert total == n_vq + 7 and text == f"{total} steps (vqvae {n_vq} + policy 7)"
+    # A single-phase policy trains exactly --steps.
+    assert run_steps_of(RunConfig(preset="ci", policy="act", steps=7).resolve()) == (7, "7 steps")
