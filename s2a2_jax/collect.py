@@ -22,6 +22,7 @@ import envs
 from envs import expert
 from s2a2_jax import frontend_record
 from s2a2_jax.data import (
+    OPTIONAL_FIELDS,
     STEP_FIELDS,
     DatasetError,
     atomic_json,
@@ -302,6 +303,7 @@ class _Collector:
                 "spatial_map_range": smap_rng,
                 "spectrogram": spec,
                 "spectrogram_range": spec_rng,
+                **{k: o[k] for k in OPTIONAL_FIELDS},  # the diagnostic conditions' vectors
                 "sound_id": ps.env.info["sound_id"],
                 "sound_offset": ps.sound_offset,
                 "success": ps.env.metrics["success"] > 0,
@@ -382,7 +384,8 @@ class _Collector:
         if not len(ended) or not success[ended[0]]:
             return {"success": False}
         t_end = int(ended[0])
-        steps = {k: np.concatenate([c[k][j] for c in chunks])[:t_end] for k in STEP_FIELDS}
+        fields = (*STEP_FIELDS, *OPTIONAL_FIELDS)
+        steps = {k: np.concatenate([c[k][j] for c in chunks])[:t_end] for k in fields}
         first = chunks[0]
         return {
             "success": True,

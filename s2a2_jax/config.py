@@ -201,10 +201,13 @@ class RunConfig:
     """Task: localization, identification, li (localization & identification), exploratory."""
     policy: Annotated[Policy | None, *_pick("policy", vocab.POLICIES, "policy")] = None
     """Policy network: act, diffusion, vqbet, pi0."""
-    condition: Annotated[Condition | None, *_pick("condition", vocab.CONDITIONS, "condition")] = (
-        None
-    )
-    """Input condition: baseline (RGB+state), s2a2 (all), wo_spec (no spectrogram), wo_spat."""
+    condition: Annotated[
+        Condition | None, *_pick("condition", vocab.ALL_CONDITIONS, "condition")
+    ] = None
+    """Input condition: baseline (RGB+state), s2a2 (all), wo_spec (no spectrogram), wo_spat; and
+    the vector-only diagnostics, NOT in the paper: oracle (state + object centres + which
+    object sounds / the sound id), oracle_blind (without the acoustic facts), oracle_heard (the
+    front-end's live estimate in their place)."""
     policy_preset: Annotated[
         PolicyPreset | None, *_pick("policy preset", vocab.POLICY_PRESETS, "policy_preset")
     ] = None
@@ -283,7 +286,7 @@ class RunConfig:
             ("preset", self.preset, RUN_PRESETS),
             ("task", self.task, vocab.TASKS),
             ("policy", self.policy, vocab.POLICIES),
-            ("condition", self.condition, vocab.CONDITIONS),
+            ("condition", self.condition, vocab.ALL_CONDITIONS),
             ("policy preset", self.policy_preset, vocab.POLICY_PRESETS),
         ):
             if value is not None:

@@ -102,98 +102,107 @@ def make_rollout(
         The function; jit it (``graphdef`` static) or call :func:`evaluate`.
     """
 
-    def rollout(graphdef, params, rest, keys, reset_keys=None):
-        n = keys.shape[0]
-        if reset_keys is None:
-            reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)
-        rkeys = reset_keys
-        pkey = jax.random.fold_in(keys[0], 1)
+    def pieces(n):
+        """The pipeline's reset and step for a batch of ``n`` episodes."""
         if n == 1:
             # One environment: no vmap (on the CPU, vmapped MJX is much slower than a single
             # environment); the batch axis of one is added around the pipeline instead.
             add = lambda tree: jax.tree.map(lambda x: x[None], tree)
             drop = lambda tree: jax.tree.map(lambda x: x[0], tree)
-            reset = lambda k: add(pipeline.reset(k[0]))
 
             def step(ps, a):
                 ps, obs = pipeline.step(drop(ps), a[0])
                 return add(ps), add(obs)
-        else:
-            reset = jax.vmap(pipeline.reset)
-            # Episodes reset together and stay in lock step: one audio branch for the batch
-            # (under vmap, a per-episode cond would run the front-end at every step).
-            # Pipelines without it (test stand-ins) are vmapped.
-            step = getattr(pipeline, "step_batch", None) or jax.vmap(pipeline.step)
-        ps = reset(rkeys)
-        if policy_step is None:
-            from flax import nnx
 
-            model = nnx.merge(graphdef, params, rest)
-            nobs0 = pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs))
-            ws = cfg.exec_init(nobs0)
-        else:
-            model, ws = None, jnp.zeros(())
-
-        def body(carry, t):
-            ps, ws, done, success, t_done = carry
-            key = jax.random.fold_in(pkey, t)
-            if policy_step is None:
-                nobs = pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs))
-                ws, a = cfg.exec_step(model, ws, nobs, key)
-                a = pbase.unnormalize_actions(cfg, a)
-            else:
-                a = policy_step(ps.obs, t, key)
-            info = ps.env.info
-            scene_before = (
-                info["source_pos"],
-                info.get("source_active", jnp.ones(info["source_pos"].shape[:1], bool)),
-            )
-            ps, obs = step(ps, a)
-            env_done = ps.env.done.astype(bool)
-            env_success = ps.env.metrics["success"].astype(bool)
-            first = env_done & ~done
-            success = jnp.where(first, env_success, success)
-            t_done = jnp.where(first, t + 1, t_done)
-            done = done | env_done
-            frames = {}
-            if n_video:
-                frames = {
-                    "rgb": obs["rgb"][:n_video],
-                    "spatial_map": obs["spatial_map"][:n_video],
-                    "spectrogram": obs["spectrogram"][:n_video],
-                    # The acoustic scene before the step (state t), as the audio hop of step
-                    # t is rendered: enough to re-render the microphone signals afterwards.
-                    "source_pos": scene_before[0][:n_video],
-                    "source_active": scene_before[1][:n_video],
-                }
-            if record_latents:
-                # Same history and key as the re-plan of this step: the features of the chunk
-                # being executed. Computed only at re-planning steps (zeros elsewhere).
-                latents = lambda: model.latents(ws.obs_hist, key)
-                idx = getattr(ws, "idx", None)
-                if idx is None:  # temporal ensembling: a new chunk every step
-                    lat, replanned = latents(), jnp.ones((n,), bool)
-                else:
-                    zeros = lambda: jax.tree.map(
-                        lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(latents)
-                    )
-                    lat = jax.lax.cond(idx == 1, latents, zeros)
-                    replanned = jnp.broadcast_to(idx == 1, (n,))
-                frames["latent_intermediate"] = lat["intermediate"]
-                frames["latent_final"] = lat["final"]
-                frames["replanned"] = replanned
-                frames["alive"] = ~(done & ~first)
-            return (ps, ws, done, success, t_done), frames
-
-        init = (
-            ps,
-            ws,
-            jnp.zeros((n,), bool),
-            jnp.zeros((n,), bool),
-            jnp.full((n,), n_steps, jnp.int32),
+            return (lambda k: add(pipeline.reset(k[0]))), step
+        # Episodes reset together and stay in lock step: one audio branch for the batch
+        # (under vmap, a per-episode cond would run the front-end at every step).
+        # Pipelines without it (test stand-ins) are vmapped.
+        return jax.vmap(pipeline.reset), getattr(pipeline, "step_batch", None) or jax.vmap(
+            pipeline.step
         )
-        (ps, _, done, success, t_done), frames = jax.lax.scan(body, init, jnp.arange(n_steps))
+
+    def model_of(graphdef, params, rest):
+        if policy_step is not None:
+            return None
+        from flax import nnx
+
+        return nnx.merge(graphdef, params, rest)
+
+    def init(graphdef, params, rest, keys, reset_keys=None):
+        """The carry at t = 0: ``(pipeline state, wrapper state, done, success, t_done)``."""
+        n = keys.shape[0]
+        if reset_keys is None:
+            reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)
+        ps = pieces(n)[0](reset_keys)
+        if policy_step is None:
+            ws = cfg.exec_init(pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs)))
+        else:
+            ws = jnp.zeros(())
+        false = jnp.zeros((n,), bool)
+        return ps, ws, false, false, jnp.full((n,), n_steps, jnp.int32)
+
+    def body(graphdef, params, rest, keys, carry, t):
+        """One control step: the policy acts on the current observation, the pipeline steps.
+        Returns ``(carry, frames)``."""
+        n = keys.shape[0]
+        model = model_of(graphdef, params, rest)
+        step = pieces(n)[1]
+        ps, ws, done, success, t_done = carry
+        key = jax.random.fold_in(jax.random.fold_in(keys[0], 1), t)
+        if policy_step is None:
+            nobs = pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs))
+            ws, a = cfg.exec_step(model, ws, nobs, key)
+            a = pbase.unnormalize_actions(cfg, a)
+        else:
+            a = policy_step(ps.obs, t, key)
         info = ps.env.info
+        scene_before = (
+            info["source_pos"],
+            info.get("source_active", jnp.ones(info["source_pos"].shape[:1], bool)),
+        )
+        ps, obs = step(ps, a)
+        env_done = ps.env.done.astype(bool)
+        env_success = ps.env.metrics["success"].astype(bool)
+        first = env_done & ~done
+        success = jnp.where(first, env_success, success)
+        t_done = jnp.where(first, t + 1, t_done)
+        done = done | env_done
+        frames = {}
+        if n_video:
+            frames = {
+                "rgb": obs["rgb"][:n_video],
+                "spatial_map": obs["spatial_map"][:n_video],
+                "spectrogram": obs["spectrogram"][:n_video],
+                # The acoustic scene before the step (state t), as the audio hop of step
+                # t is rendered: enough to re-render the microphone signals afterwards.
+                "source_pos": scene_before[0][:n_video],
+                "source_active": scene_before[1][:n_video],
+            }
+        if record_latents:
+            # Same history and key as the re-plan of this step: the features of the chunk
+            # being executed. Computed only at re-planning steps (zeros elsewhere).
+            latents = lambda: model.latents(ws.obs_hist, key)
+            idx = getattr(ws, "idx", None)
+            if idx is None:  # temporal ensembling: a new chunk every step
+                lat, replanned = latents(), jnp.ones((n,), bool)
+            else:
+                zeros = lambda: jax.tree.map(
+                    lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(latents)
+                )
+                lat = jax.lax.cond(idx == 1, latents, zeros)
+                replanned = jnp.broadcast_to(idx == 1, (n,))
+            frames["latent_intermediate"] = lat["intermediate"]
+            frames["latent_final"] = lat["final"]
+            frames["replanned"] = replanned
+            frames["alive"] = ~(done & ~first)
+        return (ps, ws, done, success, t_done), frames
+
+    def finish(carry, frames):
+        """The rollout's outputs from the final carry and the stacked (T, ...) frames."""
+        ps, _, done, success, t_done = carry
+        info = ps.env.info
+        n = done.shape[0]
         return {
             "success": success,
             "done": done,
@@ -204,7 +213,59 @@ def make_rollout(
             "frames": frames,
         }
 
+    def rollout(graphdef, params, rest, keys, reset_keys=None):
+        carry = init(graphdef, params, rest, keys, reset_keys)
+        carry, frames = jax.lax.scan(
+            lambda c, t: body(graphdef, params, rest, keys, c, t), carry, jnp.arange(n_steps)
+        )
+        return finish(carry, frames)
+
+    rollout.init, rollout.body, rollout.finish = init, body, finish
+    rollout.n_steps, rollout.record_latents = n_steps, record_latents
     return rollout
+
+
+class StepwiseRollout:
+    """:func:`make_rollout`'s episodes as one jitted control step called from Python.
+
+    The same ``init`` / ``body`` as the scanned rollout (so the same policy, execution rule and
+    pipeline), compiled for one control step, and stopped once every episode has ended (checked
+    every 16 steps; the remaining frames repeat the last one, as the ended environments are
+    frozen). On the CPU, with the physics substeps as a scan (``ObsConfig.unroll_physics=False``)
+    it compiles far faster than the scan over control steps around unrolled substeps.
+
+    Call it like the jitted rollout: ``(graphdef, params, rest, keys, reset_keys) -> outputs``.
+    """
+
+    def __init__(self, rollout):
+        self.rollout = rollout
+        self._init = jax.jit(rollout.init, static_argnums=0)
+        self._body = jax.jit(rollout.body, static_argnums=0, donate_argnums=4)
+
+    def __call__(self, graphdef, params, rest, keys, reset_keys=None):
+        carry = self._init(graphdef, params, rest, keys, reset_keys)
+        frames = []
+        n_steps = self.rollout.n_steps
+        for t in range(n_steps):
+            carry, fr = self._body(graphdef, params, rest, keys, carry, jnp.asarray(t, jnp.int32))
+            frames.append(fr)
+            early = not self.rollout.record_latents  # latents mark each step alive or not
+            if early and (t + 1) % 16 == 0 and bool(np.all(jax.device_get(carry[2]))):
+                break
+        frames += [frames[-1]] * (n_steps - len(frames))
+        frames = jax.tree.map(lambda *x: jnp.stack(x), *frames) if frames[0] else {}
+        return self.rollout.finish(carry, frames)
+
+
+def compile_rollout(pipeline, rollout, stepwise: bool | None = None):
+    """A reusable compiled form of ``rollout`` (:func:`make_rollout`'s result) for
+    :func:`evaluate`'s ``compiled``: a :class:`StepwiseRollout` when ``stepwise`` (None: on the
+    CPU when the pipeline runs its physics substeps as a scan), else ``jax.jit``."""
+    if stepwise is None:
+        stepwise = jax.default_backend() == "cpu" and not getattr(pipeline, "unroll_physics", True)
+    if stepwise:
+        return StepwiseRollout(rollout)
+    return jax.jit(rollout, static_argnums=0)
 
 
 def evaluate(
@@ -249,7 +310,8 @@ def evaluate(
     graphdef, params, rest = model_state
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes))
     sequential = jax.default_backend() == "cpu" and n_episodes > 1 and policy_step is None
-    fn = compiled or jax.jit(
+    fn = compiled or compile_rollout(
+        pipeline,
         make_rollout(
             pipeline,
             cfg,
@@ -258,7 +320,6 @@ def evaluate(
             policy_step,
             record_latents,
         ),
-        static_argnums=0,
     )
     if not sequential:
         out = jax.device_get(fn(graphdef, params, rest, keys, reset_keys))

@@ -160,6 +160,12 @@ class Pipeline:
 
     # -- pieces ------------------------------------------------------------------------------
 
+    def with_obs_config(self, **changes) -> Pipeline:
+        """The same environment, arrays, room and front-end with ``ObsConfig`` fields changed
+        (for example ``render=False`` for an evaluation whose condition sees no image)."""
+        oc = dataclasses.replace(self.obs_config, **changes)
+        return Pipeline(self.env, self.audio_config, self.geometry, oc, self.room)
+
     @property
     def unroll_physics(self) -> bool:
         u = self.obs_config.unroll_physics

@@ -203,7 +203,6 @@ class _Evaluator:
         self._fn = None
 
     def __call__(self, model, key, progress: bool = False):
-        import jax
 
         from policies import base as pbase
         from s2a2_jax import evaluate as ev
@@ -215,9 +214,9 @@ class _Evaluator:
                 workspace.console().print(
                     "compiling the evaluation rollout (the first episode includes it) ..."
                 )
-            self._fn = jax.jit(
+            self._fn = ev.compile_rollout(
+                self.pipeline,
                 ev.make_rollout(self.pipeline, self.pcfg, self.cfg.episode_steps, self.n_video),
-                static_argnums=0,
             )
         with progress_bar(progress) as bar:
             job = bar.add_task("eval episodes", total=self.cfg.eval_episodes, info="")
@@ -232,6 +231,21 @@ class _Evaluator:
                 compiled=self._fn,
                 on_episodes=lambda done, _total: bar.update(job, completed=done),
             )
+
+
+def eval_pipeline(cfg: RunConfig):
+    """The pipeline of the closed-loop evaluation: :func:`workspace.make_pipeline`'s, except that
+    a vector-only diagnostic condition (``oracle*``, not in the paper) renders no camera and, on
+    the CPU, keeps the physics substeps as a scan (``evaluate`` then runs one jitted control
+    step per call, which compiles in a fraction of the scanned rollout's time)."""
+    import jax
+
+    from s2a2_jax import vocab
+
+    pipe = workspace.make_pipeline(cfg)
+    if cfg.condition not in vocab.DIAGNOSTIC_CONDITIONS:
+        return pipe
+    return pipe.with_obs_config(render=False, unroll_physics=jax.default_backend() != "cpu")
 
 
 def run_steps_of(cfg: RunConfig) -> tuple[int, str]:
@@ -304,7 +318,7 @@ def stage_train(cfg: RunConfig):
     workspace.save_run_config(cfg)
     eval_fn = None
     if cfg.eval_every:
-        evaluator = _Evaluator(cfg, pcfg, workspace.make_pipeline(cfg))
+        evaluator = _Evaluator(cfg, pcfg, eval_pipeline(cfg))
 
         def eval_fn(state, step):
             rates, lows, highs = [], [], []
@@ -357,7 +371,7 @@ def stage_eval(cfg: RunConfig) -> dict:
     out = workspace.run_dir(cfg)
     trained = workspace.load_trained(cfg)
     n_video = min(cfg.video_episodes, cfg.eval_episodes)
-    evaluator = _Evaluator(cfg, trained.policy_config, workspace.make_pipeline(cfg), n_video)
+    evaluator = _Evaluator(cfg, trained.policy_config, eval_pipeline(cfg), n_video)
     results = []
     t0 = time.perf_counter()
     for i in range(trained.n_seeds):

@@ -27,6 +27,7 @@ from s2a2_jax.data.sampler import Sampler, window_indices
 from s2a2_jax.data.schema import (
     FORMAT,
     OBS_KEYS,
+    OPTIONAL_FIELDS,
     RANGE_OF,
     STEP_FIELDS,
     VERSION,
@@ -38,6 +39,7 @@ __all__ = [
     "CHUNK_MAGIC",
     "FORMAT",
     "OBS_KEYS",
+    "OPTIONAL_FIELDS",
     "RANGE_OF",
     "STEP_FIELDS",
     "VERSION",

@@ -17,9 +17,9 @@ from s2a2_jax.data.chunked import ChunkedArray, dequantize_frames, quantize_fram
 from s2a2_jax.data.schema import (
     EPISODES_DIR,
     META_FILE,
+    OPTIONAL_FIELDS,
     RANGE_OF,
     STATS_FILE,
-    OPTIONAL_FIELDS,
     STEP_FIELDS,
     DatasetError,
     check_meta,

@@ -10,7 +10,7 @@ import numpy as np
 
 from s2a2_jax import vocab
 from s2a2_jax.data.chunked import ChunkedArray, dequantize_frames
-from s2a2_jax.data.schema import OBS_KEYS, RANGE_OF, has_channels
+from s2a2_jax.data.schema import OBS_KEYS, RANGE_OF, DatasetError, has_channels
 
 if TYPE_CHECKING:
     from s2a2_jax.data.format import Dataset
@@ -89,6 +89,14 @@ class Sampler:
         if batch_size < 1 or n_obs < 1 or horizon < 1:
             raise ValueError(
                 f"batch_size, n_obs, horizon must be >= 1: {batch_size, n_obs, horizon}"
+            )
+        lacking = [
+            k for k in obs_keys if any(k not in dataset.stored(i) for i in range(len(dataset)))
+        ]
+        if lacking:  # the optional vectors of the diagnostic conditions
+            raise DatasetError(
+                f"{dataset.root}: no {lacking} vectors stored (a dataset imported or collected "
+                "before the oracle* conditions existed); collect the dataset again"
             )
         self.ds = dataset
         self.obs_keys = tuple(obs_keys)

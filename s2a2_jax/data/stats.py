@@ -9,13 +9,21 @@ from pathlib import Path
 import numpy as np
 
 from s2a2_jax.data.chunked import ChunkedArray, dequantize_frames
-from s2a2_jax.data.schema import RANGE_OF, STATS_FILE, DatasetError, episode_dir, has_channels
+from s2a2_jax.data.schema import (
+    OPTIONAL_FIELDS,
+    RANGE_OF,
+    STATS_FILE,
+    DatasetError,
+    episode_dir,
+    has_channels,
+)
 
 
 def compute_stats(ds_root: Path, episodes: list[dict], max_image_samples: int = 256) -> dict:
     """Normalization statistics in the policies' layout (``policies.base.NormStats.from_dict``).
 
-    ``state`` and ``actions``: mean/std/min/max per dimension over every stored step. ``rgb``
+    ``state``, ``actions`` and the optional vectors (``schema.OPTIONAL_FIELDS``, where every
+    episode stores them): mean/std/min/max per dimension over every stored step. ``rgb``
     (per colour channel, in [0, 1]), ``spatial_map`` (per array channel) and ``spectrogram`` (one
     scalar): the same over up to ``max_image_samples`` frames drawn evenly from all episodes
     (a fixed seed, so the same dataset gives the same statistics).
@@ -31,12 +39,16 @@ def compute_stats(ds_root: Path, episodes: list[dict], max_image_samples: int = 
     """
     rng = np.random.default_rng(0)
     states, actions = [], []
+    vectors: dict[str, list[np.ndarray]] = {k: [] for k in OPTIONAL_FIELDS}
     frames: dict[str, list[np.ndarray]] = {"rgb": [], "spatial_map": [], "spectrogram": []}
     per_ep = max(1, max_image_samples // max(1, len(episodes)))
     for ep in episodes:
         d = episode_dir(ds_root, ep["index"])
         states.append(np.load(d / "state.npy"))
         actions.append(np.load(d / "action.npy"))
+        for name in OPTIONAL_FIELDS:
+            if (d / f"{name}.npy").is_file():
+                vectors[name].append(np.load(d / f"{name}.npy"))
         for name in frames:
             arr = ChunkedArray(d / f"{name}.chk")
             k = min(len(arr), per_ep)
@@ -59,13 +71,17 @@ def compute_stats(ds_root: Path, episodes: list[dict], max_image_samples: int = 
             "max": np.atleast_1d(x.max(axes)).astype(np.float32),
         }
 
-    return {
+    out = {
         "state": block(np.concatenate(states), 1),
         "actions": block(np.concatenate(actions), 1),
         "rgb": block(np.concatenate(frames["rgb"]), 1),
         "spatial_map": block(np.concatenate(frames["spatial_map"]), 1),
         "spectrogram": block(np.concatenate(frames["spectrogram"]), 0),
     }
+    for name, v in vectors.items():  # the optional vectors, where every episode has them
+        if v and len(v) == len(episodes):
+            out[name] = block(np.concatenate(v), 1)
+    return out
 
 
 def save_stats(root: Path, stats: dict) -> None:

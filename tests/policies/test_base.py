@@ -55,7 +55,7 @@ def test_cross_field_checks():
         policies.config("diffusion", num_inference_steps=10)
 
 
-@pytest.mark.parametrize("condition", list(base.CONDITIONS))
+@pytest.mark.parametrize("condition", policies.conditions())
 def test_fake_batch_structure(condition):
     cfg = policies.config("diffusion", "ci", condition)
     batch = cfg.fake_batch(3, jax.random.key(0))
@@ -183,3 +183,40 @@ def test_policies_do_not_import_torch():
         "policies.config('act'); assert 'torch' not in sys.modules, 'torch imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+@pytest.mark.parametrize("name", ["act", "diffusion", "vqbet"])
+def test_diagnostic_conditions_are_vector_only(name):
+    """The oracle* conditions (not in the paper) feed the state and small vectors, no image."""
+    assert base.DIAGNOSTIC_CONDITIONS == ("oracle", "oracle_blind", "oracle_heard")
+    widths = {"oracle": 9 + 6 + 4, "oracle_blind": 9 + 6, "oracle_heard": 9 + 6 + 6}
+    for cond, width in widths.items():
+        cfg = policies.config(name, "ci", cond)
+        assert cfg.vector_keys == cfg.obs_keys and cfg.obs_keys[0] == "state"
+        assert cfg.state_dim == width
+        batch = cfg.fake_batch(2, jax.random.key(0))
+        assert {k: v.shape[-1] for k, v in batch["obs"].items()} == {
+            k: 9 if k == "state" else base.VECTOR_DIMS[k] for k in cfg.obs_keys
+        }
+        assert base.state_vector(cfg, batch["obs"]).shape == (2, cfg.n_obs_steps, width)
+
+
+def test_oracle_policy_reads_the_privileged_vector():
+    """ACT under ``oracle`` trains on the concatenated vector: changing only the ``truth``
+    vector changes the predicted chunk (a model that dropped it would not)."""
+    cfg = policies.config("act", "ci", "oracle")
+    model = cfg.create(jax.random.key(0))
+    batch = cfg.fake_batch(2, jax.random.key(1))
+    loss, _ = model.loss(batch, jax.random.key(2))
+    assert np.isfinite(float(loss))
+    obs = batch["obs"]
+    flipped = dict(obs, truth=obs["truth"][..., ::-1])
+    a = model.sample_actions(obs, jax.random.key(3))
+    b = model.sample_actions(flipped, jax.random.key(3))
+    assert a.shape == (2, cfg.horizon, 9)
+    assert float(jnp.abs(a - b).max()) > 1e-4
+
+
+def test_pi0_refuses_diagnostic_conditions():
+    with pytest.raises(ValueError, match="vector-only diagnostic condition 'oracle'"):
+        policies.config("pi0", "ci", "oracle")

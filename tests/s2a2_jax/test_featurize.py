@@ -45,6 +45,8 @@ class _MovingSource:
             "source_pos": start + 0.05 * jax.random.uniform(key, (3,)),
             "source_active": jnp.array(True),
             "sound_id": jax.random.randint(key, (), 0, 2),
+            "object_pos": jnp.zeros((1, 3)),
+            "target_object": jnp.zeros((), jnp.int32),
         }
         return _State(info, {"state": jnp.zeros(9)}, jnp.zeros((), jnp.int32))
 

@@ -1,0 +1,259 @@
+"""The learning ladder on a CPU: does a policy trained by this stack succeed, and because it hears?
+
+Each rung runs through the real stages of ``s2a2_jax.run`` (the same collection, trainer,
+``evaluate``, execution rule and pipeline as ``train.py``); only the input condition changes.
+The ``oracle*`` conditions are diagnostics of this stack, NOT conditions of the paper: the policy
+sees vectors only (no image, no audio encoder), the 9 joint positions of ``state`` plus:
+
+* rung 1, ``oracle``: the object centres and the simulator's acoustic facts (which object
+  sounds, which sound).
+* rung 1b, ``oracle_blind``: the acoustic facts removed (nothing in their place): a policy that
+  cannot hear, at about chance. ``oracle_heard``: in their place the front-end's live estimate
+  computed by the pipeline in the closed loop (spatial-map peak position, spectrogram band
+  energies).
+* rung 0, ``replay``: the stored expert actions of the first demonstrations, replayed through
+  ``evaluate`` from their own reset keys.
+* baselines: ``do_nothing`` (hold the home pose, measured) and ``random_object`` (chance: the
+  replay rate over the task's (object, sound) choices; computed, not simulated).
+
+Every rate comes with its Wilson 95% interval. Finished cells are kept as JSON under
+``<out-dir>/cells``, so a killed run continues::
+
+    python -m s2a2_jax.ladder --tasks localization --policies act --conditions oracle
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from s2a2_jax import vocab
+
+RUNGS = {"oracle": "1", "oracle_blind": "1b", "oracle_heard": "1b"}
+#: Training settings per policy for the vector-only conditions on a CPU.
+POLICY_SETTINGS = {
+    "act": dict(policy_preset="quick", steps=2500, batch_size=32, lr_scale=5.0),
+    "diffusion": dict(policy_preset="quick", steps=2500, batch_size=32, lr_scale=1.0),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class LadderConfig:
+    """The ladder's grid and budget (defaults: the full-size CPU ladder)."""
+
+    tasks: tuple[str, ...] = ("localization", "li")
+    policies: tuple[str, ...] = ("act", "diffusion")
+    conditions: tuple[str, ...] = vocab.DIAGNOSTIC_CONDITIONS
+    episodes: int = 50
+    """Demonstrations per task (li: twice as many)."""
+    eval_episodes: int = 20
+    episode_steps: int = 400
+    image_size: int = 32
+    steps: int | None = None
+    """Training steps (None: :data:`POLICY_SETTINGS`)."""
+    replay_episodes: int = 2
+    data_dir: str = "data/ladder"
+    out_dir: str = "runs/ladder"
+    seed: int = 0
+
+    def __post_init__(self):
+        for kind, values, valid in (
+            ("task", self.tasks, vocab.TASKS),
+            ("policy", self.policies, tuple(POLICY_SETTINGS)),
+            ("condition", self.conditions, vocab.DIAGNOSTIC_CONDITIONS),
+        ):
+            for v in values:
+                vocab.check_choice(kind, v, valid)
+
+
+def wilson(k: int, n: int) -> list[float]:
+    from s2a2_jax.evaluate import wilson_interval
+
+    return list(wilson_interval(k, n))
+
+
+def run_config(lc: LadderConfig, task: str, policy: str, condition: str):
+    """The resolved ``RunConfig`` of one cell (the quick preset with the ladder's budget)."""
+    from s2a2_jax.config import preset
+
+    s = dict(POLICY_SETTINGS[policy])
+    if lc.steps is not None:
+        s["steps"] = lc.steps
+    return preset(
+        "quick",
+        task=task,
+        policy=policy,
+        condition=condition,
+        episodes=lc.episodes * (2 if task == "li" else 1),
+        episode_steps=lc.episode_steps,
+        image_size=lc.image_size,
+        eval_episodes=lc.eval_episodes,
+        video_episodes=0,
+        checkpoint_every=10**9,
+        log_every=250,
+        data_dir=lc.data_dir,
+        out_dir=lc.out_dir,
+        seed=lc.seed,
+        **s,
+    ).resolve()
+
+
+def _cached(lc: LadderConfig, name: str, make) -> dict:
+    path = Path(lc.out_dir) / "cells" / f"{name}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    cell = make()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(cell, indent=1))
+    tmp.replace(path)
+    return cell
+
+
+def _cell(task, rung, policy, condition, k, n, **extra) -> dict:
+    rate = None if n is None else k / n
+    ci = None if n is None else wilson(k, n)
+    return dict(task=task, rung=rung, policy=policy, condition=condition, k=k, n=n,
+                success_rate_mean=rate, ci95=ci, **extra)  # fmt: skip
+
+
+def scripted_cells(lc: LadderConfig, task: str) -> list[dict]:
+    """Rung 0 (replay of stored demonstrations), the do-nothing and random-object baselines."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs import scene
+    from s2a2_jax import data, run, workspace
+    from s2a2_jax import evaluate as ev
+
+    cfg = run_config(lc, task, "act", "oracle")
+    run.stage_collect(cfg)
+    pipe = run.eval_pipeline(cfg)
+
+    def replay():
+        ds = data.Dataset(workspace.dataset_root(cfg))
+        n, steps = min(lc.replay_episodes, len(ds)), lc.episode_steps
+        acts = [ds.episode(i)["action"] for i in range(n)]
+        acts = jnp.asarray(
+            np.stack([np.concatenate([a, np.repeat(a[-1:], steps - len(a), 0)]) for a in acts])
+        )
+        root = jax.random.key(cfg.seed)
+        keys = jnp.stack([jax.random.fold_in(root, ds.episodes[i]["index"]) for i in range(n)])
+        t0 = time.perf_counter()
+        res = ev.evaluate(
+            pipe, None, (None, None, None), jax.random.key(0), n_episodes=n, n_steps=steps,
+            policy_step=lambda obs, t, k: jax.lax.dynamic_index_in_dim(acts, t, 1, False),
+            reset_keys=keys,
+        )  # fmt: skip
+        k = int(res.success.sum())
+        return _cell(task, "0", "replay", "expert actions", k, n,
+                     seconds=time.perf_counter() - t0)  # fmt: skip
+
+    def do_nothing():
+        home = jnp.asarray(scene.HOME_QPOS[:9], jnp.float32)
+        n = min(lc.eval_episodes, 4)
+        res = ev.evaluate(
+            pipe, None, (None, None, None), jax.random.key(20_000 + cfg.seed), n_episodes=n,
+            n_steps=lc.episode_steps,
+            policy_step=lambda obs, t, k: jnp.broadcast_to(home, (obs["state"].shape[0], 9)),
+        )  # fmt: skip
+        return _cell(task, "baseline", "do_nothing", "hold home", int(res.success.sum()), n)
+
+    rep = _cached(lc, f"{task}_replay", replay)
+    cells = [rep, _cached(lc, f"{task}_do_nothing", do_nothing)]
+    import envs
+
+    spec = envs.tasks.SPECS[task]
+    choices = len(spec.objects) * spec.n_sounds
+    chance = _cell(task, "baseline", "random_object", f"1/{choices} x replay", None, None)
+    chance["success_rate_mean"] = rep["success_rate_mean"] / choices
+    return cells + [chance]
+
+
+def policy_cell(lc: LadderConfig, task: str, policy: str, condition: str) -> dict:
+    """Collects (if needed), trains and evaluates one (task, policy, condition) cell."""
+    from s2a2_jax import run, workspace
+
+    cfg = run_config(lc, task, policy, condition)
+
+    def make():
+        t0 = time.perf_counter()
+        run.stage_collect(cfg)
+        run.stage_train(cfg)
+        t_train = time.perf_counter() - t0
+        summary = run.stage_eval(cfg)
+        n = cfg.eval_episodes
+        k = int(round(summary["success_rate_mean"] * n))
+        return _cell(
+            task, RUNGS[condition], policy, condition, k, n, train_steps=cfg.steps,
+            batch_size=cfg.batch_size, lr_scale=cfg.lr_scale, episodes=cfg.episodes,
+            image_size=cfg.image_size, train_seconds=t_train,
+            eval_seconds=summary["eval_seconds"],
+        )  # fmt: skip
+
+    return _cached(lc, workspace.run_dir(cfg).name, make)
+
+
+def table(cells: list[dict]) -> str:
+    """The cells as a fixed-width text table (success %, k/n, Wilson 95% interval)."""
+    lines = [f"{'task':<13} {'rung':<8} {'policy':<13} {'condition':<18} {'success':>8} "
+             f"{'k/n':>7}  95% CI"]  # fmt: skip
+    for c in cells:
+        ci = c.get("ci95")
+        ci_s = f"[{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]" if ci else "-"
+        kn = f"{c['k']}/{c['n']}" if c.get("n") else "-"
+        lines.append(
+            f"{c['task']:<13} {c['rung']:<8} {c['policy']:<13} {c['condition']:<18} "
+            f"{100 * c['success_rate_mean']:>7.1f}% {kn:>7}  {ci_s}"
+        )
+    return "\n".join(lines)
+
+
+def run_ladder(lc: LadderConfig) -> dict:
+    """Every cell of the grid (finished ones read back); writes ``<out_dir>/ladder.json``."""
+    cells = []
+    for task in lc.tasks:
+        cells += scripted_cells(lc, task)
+        for policy in lc.policies:
+            for cond in lc.conditions:
+                cells.append(policy_cell(lc, task, policy, cond))
+                print(table(cells[-1:]).splitlines()[-1], flush=True)
+    out = {"config": dataclasses.asdict(lc), "cells": cells}
+    path = Path(lc.out_dir) / "ladder.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    print(table(cells))
+    return out
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(
+        description="The CPU learning ladder (rung 0 replay, rung 1 oracle, rung 1b "
+        "oracle_blind / oracle_heard, with do-nothing and random-object baselines). The "
+        "oracle* conditions are diagnostics of this stack, NOT in the paper: the policy sees "
+        "vectors only (the joint positions, object centres, and the acoustic facts from the "
+        "simulator, nothing, or the front-end's live estimate)."
+    )
+    d = LadderConfig()
+    p.add_argument("--tasks", nargs="+", default=list(d.tasks))
+    p.add_argument("--policies", nargs="+", default=list(d.policies))
+    p.add_argument("--conditions", nargs="+", default=list(d.conditions))
+    for f in ("episodes", "eval_episodes", "episode_steps", "image_size", "replay_episodes"):
+        p.add_argument(f"--{f.replace('_', '-')}", type=int, default=getattr(d, f))
+    p.add_argument("--steps", type=int, default=None, help="training steps (default: per policy)")
+    p.add_argument("--data-dir", default=d.data_dir)
+    p.add_argument("--out-dir", default=d.out_dir)
+    p.add_argument("--seed", type=int, default=d.seed)
+    a = vars(p.parse_args(argv))
+    for k in ("tasks", "policies", "conditions"):
+        a[k] = tuple(a[k])
+    return run_ladder(LadderConfig(**a))
+
+
+if __name__ == "__main__":
+    main()
