@@ -4,7 +4,9 @@
   inside ``envs.make``);
 * ``envs`` never imports ``audio`` and ``audio`` never imports ``envs`` (``s2a2_jax.pipeline``
   joins them);
-* only ``s2a2_jax.export`` imports torch (its twins; ``convert`` imports them on first use);
+* only ``s2a2_jax.export`` imports torch (its twins; ``convert`` imports them on first use),
+  except one lazy import inside ``policies.encoders``' weight-file reader, which reads a user's
+  torchvision ``.pth`` ResNet-18 file (torch's own pickle format) only when one is given;
 * every module of the four packages imports alone, and their imports (lazy ones too) form no
   circle.
 """
@@ -139,6 +141,10 @@ def _imports(path: Path, top_level_only: bool) -> set[str]:
     return names
 
 
+#: Modules allowed one lazy (in-function) torch import: reading torchvision ``.pth`` weights.
+LAZY_TORCH = frozenset({"policies.encoders"})
+
+
 def test_static_layers_and_no_import_circle():
     mods = set(_modules())
     files = {}
@@ -154,7 +160,9 @@ def test_static_layers_and_no_import_circle():
             problems.append(f"{mod} imports audio")
         if mod.split(".")[0] == "audio" and "envs" in tops:
             problems.append(f"{mod} imports envs")
-        if "torch" in tops and not mod.startswith("s2a2_jax.export"):
+        top_level = {n.split(".")[0] for n in _imports(path, top_level_only=True)}
+        lazy_ok = mod in LAZY_TORCH and "torch" not in top_level
+        if "torch" in tops and not mod.startswith("s2a2_jax.export") and not lazy_ok:
             problems.append(f"{mod} imports torch")
     assert not problems, "\n".join(problems)
     graph = {m: {n for n in _imports(p, False) if n in mods and n != m} for m, p in files.items()}

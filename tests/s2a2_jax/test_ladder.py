@@ -7,6 +7,7 @@ ensembling, the pipeline). The full-size figures come from ``python -m s2a2_jax.
 """
 
 import json
+import os
 
 import pytest
 
@@ -24,6 +25,10 @@ def test_ladder_config_refuses_paper_conditions():
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(
+    os.environ.get("S2A2_LADDER_TEST") != "1",
+    reason="trains ACT for 1,500 steps (over 10 minutes on 2 cores): S2A2_LADDER_TEST=1 runs it",
+)
 def test_oracle_act_beats_do_nothing_and_random_object(tmp_path):
     lc = ladder.LadderConfig(
         tasks=("localization",),
