@@ -176,10 +176,13 @@ def test_ik_reaches_random_poses_toy_mjx(toy, rng):
         _check_jacobian(mj, chain, q, pos[i], mat[i], jac[i], qpos0)
 
 
-def test_ik_reaches_random_poses_panda(rng):
+def test_ik_reaches_random_poses_panda():
     """Random reachable Panda poses (FK of random joint values) within 2 mm and 1 degree."""
     from envs import scene
 
+    # Its own generator: the session-wide one's draws depend on which tests ran before in the
+    # same worker, which made the sampled poses (and the 1-in-16 miss allowance) vary by run.
+    rng = np.random.default_rng(20261215)
     mj = scene.load_mj_model()
     chain = ik.make_chain(mj, scene.EE_SITE, scene.ARM_JOINT_NAMES)
     assert chain.has_fk and chain.n == 7

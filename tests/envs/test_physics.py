@@ -129,7 +129,7 @@ def test_grasp_and_lift_keeps_object(pick_and_place):
     p = pick_and_place
     i = p["target"][0]
     pos = p["traj"]["object_pos"][0, :, i]  # (T, 3)
-    ee = p["traj"]["obs_state"][0, :, :3]
+    ee = p["traj"]["obs_ee_pose"][0, :, :3]
     t = p["lifted"] - 1
     # lifted by 10 cm (servo tracking error allowed) and still between the pads
     assert 0.085 < pos[t, 2] - p["obj0"][0, i, 2] < 0.11

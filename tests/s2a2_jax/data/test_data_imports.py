@@ -24,12 +24,13 @@ def test_data_package_imports_no_simulator_audio_or_jax():
 
 
 def test_schema_is_a_leaf():
+    """schema.py imports the standard library, numpy and the stdlib-only vocabulary alone."""
     tree = ast.parse(Path(schema.__file__).read_text())
     imported = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             imported |= {a.name.split(".")[0] for a in node.names}
-        elif isinstance(node, ast.ImportFrom):
+        elif isinstance(node, ast.ImportFrom) and node.module != "s2a2_jax.vocab":
             imported.add((node.module or "").split(".")[0])
     outside = sorted(m for m in imported if m not in sys.stdlib_module_names and m != "numpy")
     assert not outside, f"schema.py imports {outside}"
