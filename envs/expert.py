@@ -108,7 +108,7 @@ class ExpertConfig:
     """Exploratory: move up from the put-back object."""
     carry_s: float = 3.6
     """Carry the object to above the target box."""
-    lower_s: float = 0.3
+    lower_s: float = 0.1
     """Settle above the box opening (moves only if ``release_z_m`` differs from ``lift_z_m``)."""
     release_s: float = 0.5
     """Open the fingers above the box floor."""
@@ -116,6 +116,11 @@ class ExpertConfig:
     """Move up and away from the box."""
     move_fraction: float = 0.8
     """Fraction of each moving phase spent interpolating; the rest holds the goal (settling)."""
+    max_hold_s: float = 0.3
+    """The settling hold at the end of a moving phase lasts at most this long. A policy that sees
+    only the present cannot tell how long the arm has stood still: a long hold before a change
+    (the release above the box) is a wait it can never end, so holds are kept shorter than an
+    action chunk."""
     hover_m: float = 0.12
     """Height of the approach pose above the object centre."""
     grasp_offset_m: float = 0.0
@@ -337,7 +342,8 @@ class Expert:
         cfg = self.config
         goal_pos, goal_yaw = self._goal(es, info)
         dur = jnp.asarray(self.durations)[es.phase].astype(jnp.float32)
-        s = _min_jerk((es.t.astype(jnp.float32) + 1.0) / jnp.maximum(1.0, cfg.move_fraction * dur))
+        move = jnp.maximum(cfg.move_fraction * dur, dur - cfg.max_hold_s / self.dt)
+        s = _min_jerk((es.t.astype(jnp.float32) + 1.0) / jnp.maximum(1.0, move))
         pos = es.start_pos + s * (goal_pos - es.start_pos)
         yaw = es.start_yaw + s * (goal_yaw - es.start_yaw)
         # Shake: a lateral sine with a sin^2 envelope (starts and ends at rest).
@@ -410,7 +416,13 @@ class Expert:
         closed = jnp.isin(es.phase, jnp.asarray(_CLOSED))
         finger_goal = jnp.where(closed, cfg.finger_closed_m, cfg.finger_open_m)
         df = cfg.finger_speed_m_s * self.dt
-        finger_cmd = es.finger_cmd + jnp.clip(finger_goal - es.finger_cmd, -df, df)
+        # Opening starts from the fingers' measured opening: the command squeezing a held cube
+        # lies below it, and ramping up through that gap would be steps of change invisible in
+        # the observation.
+        opening = finger_goal > es.finger_cmd
+        measured = jnp.min(state.obs["state"][7:9])
+        base = jnp.where(opening, jnp.maximum(es.finger_cmd, measured), es.finger_cmd)
+        finger_cmd = base + jnp.clip(finger_goal - base, -df, df)
         action = jnp.concatenate([q_cmd, jnp.stack([finger_cmd, finger_cmd])]).astype(jnp.float32)
 
         # Listening (exploratory) and diagnosis.

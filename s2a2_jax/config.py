@@ -54,6 +54,9 @@ RunPreset = Literal["quick", "ci", "paper"]
 #: few demonstrations; it shows the machinery works, not the paper's numbers), ``ci`` (seconds,
 #: for tests), ``paper`` (the paper's settings, GPU).
 RUN_PRESETS: tuple[str, ...] = get_args(RunPreset)
+LrSchedule = Literal["preset", "constant", "cosine", "warmup", "cosine_decay"]
+#: ``--lr-schedule`` choices: the policy preset's schedule, or one of the optimizer's.
+LR_SCHEDULES: tuple[str, ...] = get_args(LrSchedule)
 
 #: The largest --image-size (px): the paper uses 224; 512 px already needs several GiB per
 #: stored episode and per batch, larger sizes exhaust memory after minutes of work.
@@ -92,6 +95,7 @@ DEFAULTS: dict[str, Any] = dict(
     steps=800,
     batch_size=8,
     lr_scale=1.0,
+    lr_schedule="preset",
     episodes=12,
     episode_steps=400,
     image_size=64,
@@ -222,6 +226,12 @@ class RunConfig:
     """Training batch size (global, split over devices)."""
     lr_scale: Annotated[float | None, _flag("lr_scale", "FLOAT")] = None
     """Multiplier on the policy preset's learning rate (1.0 = the paper's value)."""
+    lr_schedule: Annotated[
+        LrSchedule | None, *_pick("lr schedule", LR_SCHEDULES, "lr_schedule")
+    ] = None
+    """Learning-rate schedule: preset (the policy preset's: ACT constant, Diffusion cosine,
+    VQ-BeT warm-up, pi0 cosine decay), or constant, cosine (warm-up over 5% of the steps, then
+    cosine to 0 at the last step; a short run fits more precisely), warmup, cosine_decay."""
     episodes: Annotated[int | None, _flag("episodes", "INT")] = None
     """Expert demonstrations to collect (only successful ones enter the dataset)."""
     episode_steps: Annotated[int | None, _flag("episode_steps", "INT")] = None
@@ -368,9 +378,19 @@ class RunConfig:
         """The run's policy config (its preset, condition, ``--model.*`` fields, resolution and
         map channels), with ``norm_stats`` when given."""
         r = self if self.resolved else self.resolve()
-        return policy_config(
+        pcfg = policy_config(
             r.policy, r.policy_preset, r.condition, r.image_size, r.audio, r.model, norm_stats
         )
+        if r.lr_schedule in (None, "preset"):
+            return pcfg
+        opt = pcfg.optimizer
+        kw = {"schedule": r.lr_schedule}
+        if r.lr_schedule in ("cosine", "warmup"):  # warm up over 5% of the run
+            kw["warmup_steps"] = max(1, int(r.steps) // 20)
+        if r.lr_schedule == "cosine_decay" and opt.decay_steps <= opt.warmup_steps:
+            kw.update(warmup_steps=max(1, int(r.steps) // 20), decay_steps=int(r.steps),
+                      final_lr=opt.lr / 10)  # fmt: skip
+        return dataclasses.replace(pcfg, optimizer=dataclasses.replace(opt, **kw))
 
     @property
     def env_overrides(self) -> dict:

@@ -15,7 +15,7 @@ never import each other (``envs`` and ``audio``). Per control step (30 Hz):
 The observation dict has the policy contract's keys: ``rgb`` uint8 (2, H, W, 3), ``spatial_map``
 float32 (H, W, n_arrays), ``spectrogram`` float32 (H, W), ``state`` float32 (9,); and three small
 vectors for the diagnostic conditions (``oracle*``, not in the paper; :func:`privileged_obs`):
-``objects`` float32 (6,), ``truth`` float32 (4,) and ``heard`` float32 (2 + N_BANDS,).
+``objects`` float32 (10,), ``truth`` float32 (4,) and ``heard`` float32 (2 + N_BANDS,).
 
 Everything is pure and jittable; ``jax.vmap`` ``reset`` over keys and ``step`` over states, or
 use :meth:`Pipeline.step_batch` for a batch reset together (one audio ``lax.cond`` for the whole
@@ -203,7 +203,7 @@ class Pipeline:
             "spatial_map": features["spatial_map"].astype(jnp.float32),
             "spectrogram": features["spectrogram"].astype(jnp.float32),
             "state": env_state.obs["state"].astype(jnp.float32),
-            **privileged_obs(env_state.info, features),
+            **privileged_obs(env_state.info, features, env_state.obs["ee_pose"][:3]),
         }
 
     # -- public API ----------------------------------------------------------------------------
@@ -330,9 +330,11 @@ DEFAULT_ABSORPTION = 0.3
 
 #: Objects in the ``objects`` vector (tasks with one object pad the second with zeros).
 MAX_OBJECTS = 2
+#: Numbers per object in the ``objects`` vector: the centre (3) and the heading (2).
+OBJECT_DIMS = 5
 #: Frequency bands of the ``heard`` vector's spectrogram energies.
 N_BANDS = 4
-if vocab.VECTOR_DIMS != {"objects": 3 * MAX_OBJECTS, "truth": 4, "heard": 2 + N_BANDS}:
+if vocab.VECTOR_DIMS != {"objects": OBJECT_DIMS * MAX_OBJECTS, "truth": 4, "heard": 2 + N_BANDS}:
     raise ImportError(f"vocab.VECTOR_DIMS {vocab.VECTOR_DIMS} disagrees with privileged_obs")
 
 
@@ -347,20 +349,36 @@ def band_energies(spectrogram: jax.Array, n_bands: int = N_BANDS) -> jax.Array:
     return e / (e.sum(-1, keepdims=True) + 1e-6)
 
 
-def privileged_obs(info: dict, features: dict) -> dict:
+def privileged_obs(info: dict, features: dict, ee_pos: jax.Array) -> dict:
     """The vector observations of the diagnostic ``oracle*`` conditions (not in the paper).
 
-    * ``objects`` (6,): every object's centre (m, room frame; a one-object task pads zeros).
-      The boxes are fixed per task, so their positions would be a constant input: left out.
+    Positions are given from the gripper (``ee_pos``, the fingertip centre, m, room frame):
+    where an object lies relative to the hand is what a grasp needs, and it spans the same
+    range in every episode, so a policy trained on a few dozen demonstrations generalizes to new
+    object positions (in the room frame it must learn the arm's kinematics from them).
+
+    * ``objects`` (10,): per object its centre relative to the gripper (m) and its heading as
+      ``(cos 4 psi, sin 4 psi)`` (psi: the yaw of the cube's x axis; a cube looks the same every
+      90 degrees, and the expert turns the gripper to it before grasping, so without it the
+      wrist's target is unknowable); a one-object task pads zeros. The boxes are fixed per
+      task, so their positions would be a constant input: left out.
     * ``truth`` (4,): the acoustic facts from the simulator: one-hot of which object sounds
       (``info["target_object"]``) and one-hot of the sound id (A, B; it names the box in
       identification and li).
     * ``heard`` (2 + N_BANDS,): the front-end's own live estimate of the same facts, from the
       features the pipeline computed (never from the simulator): the spatial map's peak
-      (``peak_xy``, m, room frame) and the spectrogram's :func:`band_energies`.
+      (``peak_xy``, m, relative to the gripper's x, y) and the spectrogram's
+      :func:`band_energies`.
     """
-    obj = jnp.asarray(info["object_pos"], jnp.float32)
-    objects = jnp.zeros((MAX_OBJECTS, 3), jnp.float32).at[: obj.shape[0]].set(obj).reshape(-1)
+    ee_pos = jnp.asarray(ee_pos, jnp.float32)
+    obj = jnp.asarray(info["object_pos"], jnp.float32) - ee_pos
+    q = jnp.asarray(info["object_quat"], jnp.float32)  # (n, 4) w x y z
+    yaw = jnp.arctan2(
+        2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2)
+    )
+    pose = jnp.concatenate([obj, jnp.cos(4 * yaw)[:, None], jnp.sin(4 * yaw)[:, None]], axis=1)
+    objects = jnp.zeros((MAX_OBJECTS, OBJECT_DIMS), jnp.float32)
+    objects = objects.at[: obj.shape[0]].set(pose).reshape(-1)
     truth = jnp.concatenate(
         [
             jax.nn.one_hot(info["target_object"], 2, dtype=jnp.float32),
@@ -369,7 +387,7 @@ def privileged_obs(info: dict, features: dict) -> dict:
     )
     heard = jnp.concatenate(
         [
-            features["peak_xy"].astype(jnp.float32),
+            features["peak_xy"].astype(jnp.float32) - ee_pos[:2],
             band_energies(features["spectrogram"].astype(jnp.float32)),
         ]
     )

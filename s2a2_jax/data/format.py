@@ -21,6 +21,7 @@ from s2a2_jax.data.schema import (
     RANGE_OF,
     STATS_FILE,
     STEP_FIELDS,
+    VECTOR_DIMS,
     DatasetError,
     check_meta,
     episode_dir,
@@ -281,6 +282,13 @@ class Dataset:
                     arrs[name] = np.load(p, mmap_mode="r")
                     if len(arrs[name]) != ep["length"]:
                         raise DatasetError(f"{p}: {len(arrs[name])} steps, not {ep['length']}")
+                    width = tuple(arrs[name].shape[1:])
+                    if width != (VECTOR_DIMS[name],):
+                        raise DatasetError(
+                            f"{p}: per-step shape {width}, this version stores "
+                            f"({VECTOR_DIMS[name]},) (collected by an older version: collect "
+                            "it again into a new --data-dir)"
+                        )
             for k, shape in shapes.items():
                 if k == "rgb" and tuple(shape[2:4]) != (self.meta["image_size"],) * 2:
                     raise DatasetError(

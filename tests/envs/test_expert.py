@@ -174,6 +174,21 @@ def _check_episode(env, o, i, keys, task, n_steps):
     return names
 
 
+#: Longest stretch of control steps the expert may stand still (joints and fingers move less
+#: than :data:`STILL_TOL` per step): below the quick preset's 20-step ACT chunk.
+MAX_STILL_STEPS = 16
+STILL_TOL = 5e-4
+
+
+def _longest_still_run(state: np.ndarray) -> int:
+    still = np.abs(np.diff(state, axis=0)).max(axis=1) < STILL_TOL
+    best = cur = 0
+    for v in still:
+        cur = cur + 1 if v else 0
+        best = max(best, cur)
+    return best
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("task", ["localization", "identification", "li"])
 def test_expert_succeeds(task):
@@ -194,6 +209,10 @@ def test_expert_succeeds(task):
         assert "shake" not in names and "place" not in names
         # The expert carried the object it was told is the target.
         assert int(o["first_object"][i]) == int(o["target_object"][i])
+        # No wait longer than an action chunk: a policy seeing only the present cannot time one
+        # (the old 31-step hold above the box left every trained policy holding the cube there).
+        still = _longest_still_run(o["obs"]["state"][i, : int(o["length"][i])])
+        assert still <= MAX_STILL_STEPS, f"{task} episode {i}: the arm stood still {still} steps"
     if task != "localization":
         # Identification-type tasks: the box follows the sound (A -> box 0, B -> box 1).
         assert np.all(o["target_box"] == o["sound_id"][:, 0])
