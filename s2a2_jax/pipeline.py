@@ -203,7 +203,7 @@ class Pipeline:
             "spatial_map": features["spatial_map"].astype(jnp.float32),
             "spectrogram": features["spectrogram"].astype(jnp.float32),
             "state": env_state.obs["state"].astype(jnp.float32),
-            **privileged_obs(env_state.info, features, env_state.obs["ee_pose"][:3]),
+            **privileged_obs(env_state.info, features),
         }
 
     # -- public API ----------------------------------------------------------------------------
@@ -349,15 +349,10 @@ def band_energies(spectrogram: jax.Array, n_bands: int = N_BANDS) -> jax.Array:
     return e / (e.sum(-1, keepdims=True) + 1e-6)
 
 
-def privileged_obs(info: dict, features: dict, ee_pos: jax.Array) -> dict:
+def privileged_obs(info: dict, features: dict) -> dict:
     """The vector observations of the diagnostic ``oracle*`` conditions (not in the paper).
 
-    Positions are given from the gripper (``ee_pos``, the fingertip centre, m, room frame):
-    where an object lies relative to the hand is what a grasp needs, and it spans the same
-    range in every episode, so a policy trained on a few dozen demonstrations generalizes to new
-    object positions (in the room frame it must learn the arm's kinematics from them).
-
-    * ``objects`` (10,): per object its centre relative to the gripper (m) and its heading as
+    * ``objects`` (10,): per object its centre (m, room frame) and its heading as
       ``(cos 4 psi, sin 4 psi)`` (psi: the yaw of the cube's x axis; a cube looks the same every
       90 degrees, and the expert turns the gripper to it before grasping, so without it the
       wrist's target is unknowable); a one-object task pads zeros. The boxes are fixed per
@@ -367,11 +362,13 @@ def privileged_obs(info: dict, features: dict, ee_pos: jax.Array) -> dict:
       identification and li).
     * ``heard`` (2 + N_BANDS,): the front-end's own live estimate of the same facts, from the
       features the pipeline computed (never from the simulator): the spatial map's peak
-      (``peak_xy``, m, relative to the gripper's x, y) and the spectrogram's
-      :func:`band_energies`.
+      (``peak_xy``, m, room frame) and the spectrogram's :func:`band_energies`.
+
+    Positions are in the room frame: tried relative to the gripper (the hand's view of a
+    grasp), ACT's absolute joint targets generalized worse (0/20 against 1/20 on localization
+    with 39 demonstrations).
     """
-    ee_pos = jnp.asarray(ee_pos, jnp.float32)
-    obj = jnp.asarray(info["object_pos"], jnp.float32) - ee_pos
+    obj = jnp.asarray(info["object_pos"], jnp.float32)
     q = jnp.asarray(info["object_quat"], jnp.float32)  # (n, 4) w x y z
     yaw = jnp.arctan2(
         2 * (q[:, 0] * q[:, 3] + q[:, 1] * q[:, 2]), 1 - 2 * (q[:, 2] ** 2 + q[:, 3] ** 2)
@@ -387,7 +384,7 @@ def privileged_obs(info: dict, features: dict, ee_pos: jax.Array) -> dict:
     )
     heard = jnp.concatenate(
         [
-            features["peak_xy"].astype(jnp.float32) - ee_pos[:2],
+            features["peak_xy"].astype(jnp.float32),
             band_energies(features["spectrogram"].astype(jnp.float32)),
         ]
     )

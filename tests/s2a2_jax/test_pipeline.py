@@ -66,16 +66,14 @@ def test_obs_config_validation():
     assert ObsConfig(audio_rate_hz=5).steps_per_audio_update == 6
 
 
-def test_privileged_vectors_are_relative_to_the_gripper_and_carry_the_heading():
-    """``objects``: each centre minus the fingertip centre, then (cos 4 psi, sin 4 psi) of the
-    cube's yaw psi (the same for psi + 90 degrees: a cube looks the same); ``heard``: the map's
-    peak minus the gripper's x, y."""
+def test_privileged_vectors_carry_the_heading():
+    """``objects``: each centre, then (cos 4 psi, sin 4 psi) of the cube's yaw psi (the same
+    for psi + 90 degrees: a cube looks the same); ``heard``: the map's peak, band energies."""
     from s2a2_jax.pipeline import N_BANDS, privileged_obs
 
     def quat_z(psi):  # rotation by psi about z (w x y z)
         return np.array([np.cos(psi / 2), 0, 0, np.sin(psi / 2)])
 
-    ee = np.array([5.0, 5.1, 0.9], np.float32)
     pos = np.array([[5.1, 5.2, 0.77], [4.9, 4.95, 0.77]], np.float32)
     psi = np.array([0.3, -1.0])
     info = {
@@ -86,14 +84,14 @@ def test_privileged_vectors_are_relative_to_the_gripper_and_carry_the_heading():
     }
     spec = np.ones((16, 8), np.float32)
     feats = {"peak_xy": np.array([5.2, 4.8], np.float32), "spectrogram": spec}
-    out = jax.device_get(privileged_obs(info, feats, ee))
+    out = jax.device_get(privileged_obs(info, feats))
     obj = out["objects"].reshape(2, 5)
-    np.testing.assert_allclose(obj[:, :3], pos - ee, atol=1e-6)
+    np.testing.assert_allclose(obj[:, :3], pos, atol=1e-6)
     np.testing.assert_allclose(obj[:, 3], np.cos(4 * psi), atol=1e-5)
     np.testing.assert_allclose(obj[:, 4], np.sin(4 * psi), atol=1e-5)
     info["object_quat"] = np.stack([quat_z(p + np.pi / 2) for p in psi]).astype(np.float32)
-    turned = jax.device_get(privileged_obs(info, feats, ee))["objects"].reshape(2, 5)
+    turned = jax.device_get(privileged_obs(info, feats))["objects"].reshape(2, 5)
     np.testing.assert_allclose(turned[:, 3:], obj[:, 3:], atol=1e-5)
     np.testing.assert_array_equal(out["truth"], [0, 1, 1, 0])
-    np.testing.assert_allclose(out["heard"][:2], [0.2, -0.3], atol=1e-6)
+    np.testing.assert_allclose(out["heard"][:2], [5.2, 4.8], atol=1e-6)
     np.testing.assert_allclose(out["heard"][2:], np.full(N_BANDS, 1 / N_BANDS), atol=1e-5)
