@@ -187,6 +187,47 @@ def check_same_frontend(
     return diff
 
 
+#: The file of an export folder holding the rig's calibration it was exported for
+#: (``train.py --stage export --setup PATH``); the runner takes its geometry by default.
+RIG_SETUP_FILE = "setup.json"
+
+
+def rig_setup(setup, geometry: dict[str, Any], fs_hz: int):
+    """A rig's calibration, checked against the policy's training geometry and rate.
+
+    The calibration replaces the geometry (array positions, rotations, microphone order) the
+    features are computed with, never the front-end config (the normalization).
+
+    Args:
+        setup: an ``audio.calibration.Setup``, a setup file or a shipped setup's name.
+        geometry: the policy's training ``"geometry"`` dict.
+        fs_hz: the rate of the policy's front-end.
+
+    Returns:
+        The ``audio.calibration.Setup``.
+
+    Raises:
+        FileNotFoundError: no such setup file (its path named).
+        ValueError: an unreadable or invalid setup (the cause named), or one whose array
+            counts or rate are not the policy's.
+    """
+    from audio import calibration
+
+    if not isinstance(setup, calibration.Setup):
+        setup = calibration.load_setup(setup)
+    g = setup.geometry
+    for what, got, want in (
+        ("n_arrays", g.n_arrays, int(geometry["n_arrays"])),
+        ("mics_per_array", g.mics_per_array, int(geometry["mics_per_array"])),
+        ("fs_hz", setup.fs_hz, int(fs_hz)),
+    ):
+        if got != want:
+            raise ValueError(
+                f"setup {setup.name!r} has {what}={got}; the policy was trained with {want}"
+            )
+    return setup
+
+
 def preset_name(audio: dict[str, Any]) -> str:
     """``"sim"`` or ``"real"`` when ``audio`` equals that preset up to the map and
     spectrogram sizes, else ``"custom"`` (for messages and logs)."""

@@ -15,7 +15,10 @@ writes into ``dest``:
 * ``norm_stats.json``: the normalization statistics (``{key: {mean, std, min, max}}``);
 * ``policy.pt``: a TorchScript program (``torch.jit.trace`` at batch 1) mapping raw observations
   (+ noise) to the unnormalized action chunk; ``torch.jit.load`` needs no project code;
-* ``policy.onnx``: the same program in ONNX (opset 17), checked with onnxruntime when installed.
+* ``policy.onnx``: the same program in ONNX (opset 17), checked with onnxruntime when installed;
+* ``setup.json`` (only with ``setup=``): the rig's calibration the policy is exported for,
+  checked against its training geometry and rate; the runner computes the features with its
+  geometry (never another front-end config) unless told otherwise.
 
 :func:`jax_reference` is the JAX side of the parity checks: it draws the sampler's noise exactly
 as the JAX sampler does from a key, so the torch program given that noise must reproduce it.
@@ -346,6 +349,7 @@ def export_model(
     onnx: bool = True,
     check: bool = True,
     frontend: dict | None = None,
+    setup=None,
 ) -> Path:
     """Writes the export files (see the module docstring) for one NNX policy into ``dest``.
 
@@ -357,23 +361,34 @@ def export_model(
         check: measure torch-vs-JAX parity on random inputs and store it in config.json.
         frontend: the front-end record the policy was trained with (see
             :func:`policy_frontend`; None: the simulator's defaults, noted as assumed).
+        setup: the rig's calibration (``audio.calibration.Setup``, a setup file or a shipped
+            setup's name), written as ``setup.json`` (None: none).
 
     Returns:
         ``dest`` as a Path.
 
     Raises:
-        ValueError: ``dest`` exists and is not an export (``guard.check_replaceable``), or
-            the parity check failed (``guard.check_parity``: non-finite actions or a
-            difference above ``guard.PARITY_TOL``); nothing is written then.
+        ValueError: ``dest`` exists and is not an export (``guard.check_replaceable``), the
+            setup is invalid or its array counts or rate are not the policy's
+            (``frontend_record.rig_setup``), or the parity check failed
+            (``guard.check_parity``: non-finite actions or a difference above
+            ``guard.PARITY_TOL``); nothing is written then.
+        FileNotFoundError: no such setup file.
     """
     import torch
     from safetensors.numpy import save_file
+
+    from s2a2_jax import frontend_record
 
     if cfg.name not in EXPORTABLE:
         raise ValueError(f"cannot export policy {cfg.name!r}: exportable {list(EXPORTABLE)}")
     tw = _twins()
     dest = Path(dest)
     guard.check_replaceable(dest)  # before the work; nothing the export did not write goes
+    rig = None
+    if setup is not None:  # checked before the work too
+        rec = policy_frontend(cfg, frontend)
+        rig = frontend_record.rig_setup(setup, rec["geometry"], rec["audio"]["fs_hz"])
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=dest.parent))
     prog = build_program(cfg, model)
@@ -405,6 +420,11 @@ def export_model(
     if onnx:
         onnx_note = _export_onnx(prog, inputs, keys + noise_names, ref_t, tmp / "policy.onnx")
     meta = export_meta(cfg, onnx=onnx_note, checks=checks, frontend=frontend)
+    if rig is not None:
+        from audio import calibration
+
+        calibration.save_setup(rig, tmp / frontend_record.RIG_SETUP_FILE)
+        meta["frontend"]["rig_setup"] = {"name": rig.name, "file": frontend_record.RIG_SETUP_FILE}
     (tmp / "config.json").write_text(json.dumps(meta, indent=1))
     stats = cfg.norm_stats.to_dict() if cfg.norm_stats is not None else {}
     (tmp / "norm_stats.json").write_text(json.dumps(stats, indent=1))
@@ -484,19 +504,31 @@ def _export_onnx(prog, inputs, names, ref: np.ndarray, path: Path) -> dict[str, 
 
 
 def export_run(
-    run_dir: str | os.PathLike, dest: str | os.PathLike, *, onnx: bool = True, check: bool = True
+    run_dir: str | os.PathLike,
+    dest: str | os.PathLike,
+    *,
+    onnx: bool = True,
+    check: bool = True,
+    setup=None,
 ) -> Path:
     """Exports seed 0 of the latest checkpoint under ``run_dir/checkpoints`` into ``dest``.
 
     A checkpoint whose stored config lacks fields added later gets their defaults (as
-    ``train.config_from_dict`` does); ``onnx`` and ``check`` are passed to :func:`export_model`.
+    ``train.config_from_dict`` does); ``onnx``, ``check`` and ``setup`` (the rig's
+    calibration, read before the checkpoint) are passed to :func:`export_model`.
 
     Raises:
-        FileNotFoundError: no checkpoint there.
-        ValueError: the checkpoint's policy has no torch twin (names the exportable ones).
+        FileNotFoundError: no checkpoint there, or no such setup file.
+        ValueError: the checkpoint's policy has no torch twin (names the exportable ones); an
+            invalid setup, or one that does not fit the policy.
     """
     from s2a2_jax import train
 
+    if setup is not None:
+        from audio import calibration
+
+        if not isinstance(setup, calibration.Setup):
+            setup = calibration.load_setup(setup)
     run_dir = Path(run_dir)
     ckpt = train.load_checkpoint(
         run_dir / "checkpoints" if (run_dir / "checkpoints").is_dir() else run_dir
@@ -519,7 +551,7 @@ def export_run(
     _check_weights(cfg, ckpt.model_state["params"], name)
     model = train.restore_model(ckpt, seed_index=0, cfg=cfg)
     frontend = (ckpt.meta or {}).get("frontend")
-    return export_model(cfg, model, dest, onnx=onnx, check=check, frontend=frontend)
+    return export_model(cfg, model, dest, onnx=onnx, check=check, frontend=frontend, setup=setup)
 
 
 def _flat_shapes(tree, prefix=()) -> dict[str, tuple[int, ...]]:

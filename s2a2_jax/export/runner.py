@@ -40,8 +40,10 @@ warms it up so that the first ``select_action`` does not pay TorchScript's profi
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
+import sys
 import warnings
 from pathlib import Path
 
@@ -59,6 +61,8 @@ ACOUSTIC_KEYS = ("spatial_map", "spectrogram")
 #: The paper's robot setting for ACT: no temporal ensembling, 30 actions executed per chunk
 #: (``chunk_steps=ROBOT_CHUNK_STEPS``).
 ROBOT_CHUNK_STEPS = 30
+#: The front-end presets ``--frontend`` names (``audio.frontend.AudioConfig.preset``).
+FRONTEND_PRESETS = ("sim", "real")
 
 
 def resolve_device(device: str) -> str:
@@ -85,7 +89,8 @@ class S2A2Policy:
         setup: the rig's calibration (an ``audio.calibration.Setup``, a setup file or a
             shipped setup's name): replaces the training geometry (array positions, rotations,
             microphone order), never the front-end config. Its array counts and rate must be
-            the policy's.
+            the policy's. None: the training geometry (:meth:`from_exported` takes the
+            folder's ``setup.json`` then, when the export carries one).
         allow_frontend_mismatch: run a front-end other than the training one (warns).
         chunk_steps: execute this many actions of each planned chunk (from ``exec_start``)
             instead of the policy's own execution (ACT: no temporal ensembling then);
@@ -127,8 +132,10 @@ class S2A2Policy:
             )
         self.chunk_steps = int(chunk_steps)
         self.queue = tw.ActionQueue(self.chunk_steps, start)
+        #: The rig's ``audio.calibration.Setup`` the features use (None: training geometry).
+        self.setup = _load_setup(setup)
         self.audio, self.geometry = resolve_frontend(
-            meta, frontend, setup, allow_mismatch=allow_frontend_mismatch
+            meta, frontend, self.setup, allow_mismatch=allow_frontend_mismatch
         )
         self.source = None
         self._frontend = None
@@ -157,7 +164,10 @@ class S2A2Policy:
         """Loads ``policy.pt`` and ``config.json`` from an export folder.
 
         ``frontend``, ``setup``, ``allow_frontend_mismatch`` and ``chunk_steps`` are those of
-        :class:`S2A2Policy` (the front-end is checked before the program is loaded).
+        :class:`S2A2Policy` (the front-end is checked before the program is loaded). With
+        ``setup=None``, the rig's calibration the folder was exported for
+        (``frontend_record.RIG_SETUP_FILE``, written by ``train.py --stage export --setup``)
+        replaces the training geometry when the folder holds one.
 
         Args:
             directory: the folder ``export_run`` wrote.
@@ -180,6 +190,9 @@ class S2A2Policy:
                 raise ValueError(f"threads must be >= 1 or None, got {threads}")
             torch.set_num_threads(int(threads))
         meta = read_meta(d)
+        if setup is None and (d / frontend_record.RIG_SETUP_FILE).is_file():
+            setup = d / frontend_record.RIG_SETUP_FILE
+        setup = _load_setup(setup)
         resolve_frontend(meta, frontend, setup, allow_mismatch=allow_frontend_mismatch)
         device = resolve_device(device)
         dev = torch.device(device)
@@ -453,22 +466,19 @@ def resolve_frontend(
         audio = requested
     geometry = meta["geometry"]
     if setup is not None:
-        from audio import calibration
-
-        if not isinstance(setup, calibration.Setup):
-            setup = calibration.load_setup(setup)
-        g = setup.geometry
-        for what, got, want in (
-            ("n_arrays", g.n_arrays, int(geometry["n_arrays"])),
-            ("mics_per_array", g.mics_per_array, int(geometry["mics_per_array"])),
-            ("fs_hz", setup.fs_hz, int(audio["fs_hz"])),
-        ):
-            if got != want:
-                raise ValueError(
-                    f"setup {setup.name!r} has {what}={got}; the policy was trained with {want}"
-                )
-        geometry = frontend_record.geometry_dict(g)
+        rig = frontend_record.rig_setup(setup, geometry, int(audio["fs_hz"]))
+        geometry = frontend_record.geometry_dict(rig.geometry)
     return audio, geometry
+
+
+def _load_setup(setup):
+    """``setup`` as an ``audio.calibration.Setup`` (None stays None; a file or a shipped
+    setup's name is read and validated)."""
+    if setup is None:
+        return None
+    from audio import calibration
+
+    return setup if isinstance(setup, calibration.Setup) else calibration.load_setup(setup)
 
 
 def _requested_audio(frontend, trained: dict) -> tuple[str, dict]:
@@ -523,3 +533,139 @@ class _JaxFrontEnd:
         w = jax.device_put(np.asarray(window, np.float32), self._dev)
         state, feats = self._update(state, w)
         return state, {k: np.asarray(feats[k]) for k in ACOUSTIC_KEYS}
+
+
+# ------------------------------------------------------------------------------ command line
+
+
+def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
+    """Adds the arguments that load an export folder as the robot runs it (the command lines
+    of this module and of ``s2a2_jax.export.server``); :func:`policy_from_args` reads them."""
+    parser.add_argument(
+        "export_dir", metavar="EXPORT_DIR", help="an export folder (train.py --stage export)"
+    )
+    parser.add_argument(
+        "--frontend",
+        choices=FRONTEND_PRESETS,
+        default=None,
+        help="run this front-end preset (at the policy's map and spectrogram sizes) instead of "
+        "the one the policy was trained with; refused when the two differ, unless "
+        "--allow-frontend-mismatch (default: the training front-end)",
+    )
+    parser.add_argument(
+        "--allow-frontend-mismatch",
+        action="store_true",
+        help="run a --frontend that differs from the training front-end anyway (the policy "
+        "then sees features normalized differently from those it was trained on; warns)",
+    )
+    parser.add_argument(
+        "--setup",
+        metavar="PATH",
+        default=None,
+        help="the rig's calibration: a setup JSON (the format of audio/setups/*.json) or a "
+        "shipped setup's name (real_rectangle, sim_circle); replaces the array geometry, never "
+        "the front-end config, and must have the policy's array counts and rate (default: "
+        "the export's setup.json when it holds one, else the training geometry)",
+    )
+    parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, auto")
+    parser.add_argument(
+        "--frontend-device", default="cpu", help="JAX platform of the audio front-end"
+    )
+    parser.add_argument(
+        "--chunk-steps",
+        type=int,
+        default=None,
+        help=f"actions executed per planned chunk ({ROBOT_CHUNK_STEPS}: the paper's robot, "
+        "ACT without temporal ensembling; default: the policy's own execution)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sampler noise")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument(
+        "--no-warmup",
+        action="store_true",
+        help="skip the warm-up runs of the program and the front-end at load (the first "
+        "actions then pay for them)",
+    )
+
+
+def policy_from_args(args: argparse.Namespace, **kw) -> S2A2Policy:
+    """The :class:`S2A2Policy` an :func:`add_policy_arguments` command line names
+    (``kw``: further arguments of :meth:`S2A2Policy.from_exported`).
+
+    Raises:
+        ValueError: a bad value: a ``--setup`` that is missing, unreadable or invalid (its
+            value named), a ``--frontend`` that differs from the training front-end without
+            ``--allow-frontend-mismatch`` (both configs and the flag named), a setup that
+            does not fit the policy, a folder that is not an export.
+    """
+    setup = None
+    if args.setup is not None:
+        try:
+            setup = _load_setup(args.setup)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"--setup {args.setup!r}: {e}") from None
+    return S2A2Policy.from_exported(
+        args.export_dir,
+        device=args.device,
+        seed=args.seed,
+        threads=args.threads,
+        frontend_device=args.frontend_device,
+        frontend=args.frontend,
+        setup=setup,
+        allow_frontend_mismatch=args.allow_frontend_mismatch,
+        chunk_steps=args.chunk_steps,
+        warmup=not args.no_warmup,
+        **kw,
+    )
+
+
+def describe(policy: S2A2Policy) -> dict:
+    """What a loaded policy runs: policy, condition, front-end (its preset name, the training
+    one's, the fields where they differ), geometry (the rig's setup or the training one),
+    execution and devices."""
+    trained = policy.meta["audio"]
+    fe = None
+    if policy.frontend_config is not None:
+        fe = {
+            "preset": frontend_record.preset_name(policy.audio),
+            "training_preset": frontend_record.preset_name(trained),
+            "differs_from_training": sorted(
+                frontend_record.differing_fields(policy.audio, trained)
+            ),
+            "device": policy._frontend.device,
+        }
+    return {
+        "policy": policy.cfg["policy"],
+        "condition": policy.cfg["condition"],
+        "inputs": {k: policy.meta["inputs"][k][2:] for k in policy.keys},
+        "frontend": fe,
+        "geometry": "training" if policy.setup is None else f"setup {policy.setup.name!r}",
+        "chunk_steps": policy.chunk_steps,
+        "device": str(policy.device),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m s2a2_jax.export.runner EXPORT_DIR [...]``: loads an export folder as the
+    robot runs it (front-end, calibration, execution) and prints what it runs as JSON.
+
+    Bad input (not an export folder, a missing or invalid ``--setup``, a ``--frontend`` other
+    than the training one without ``--allow-frontend-mismatch``) exits with 2 and a message
+    naming it.
+    """
+    p = argparse.ArgumentParser(
+        prog="python -m s2a2_jax.export.runner",
+        description="Load an exported policy as the robot runs it and print what it runs.",
+    )
+    add_policy_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        pol = policy_from_args(args)
+    except (OSError, ValueError) as e:
+        p.error(str(e))
+    print(json.dumps({"export": str(args.export_dir), **describe(pol)}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

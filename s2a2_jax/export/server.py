@@ -8,10 +8,19 @@ observations with action chunks over a websocket (msgpack messages; protocol in
 Requests are served one at a time (the policy carries one episode's history); a request that
 lacks a key, has a wrong shape or dtype, or holds NaN gets an error reply naming the problem,
 and the server goes on.
+
+From the command line (:func:`main`; the policy arguments are the runner's,
+``s2a2_jax.export.runner.add_policy_arguments``)::
+
+    python -m s2a2_jax.export.server runs/R/export --host 0.0.0.0 --port 8765 \
+        --device auto --chunk-steps 30 --setup my_rig.json \
+        [--frontend real --allow-frontend-mismatch]
 """
 
 from __future__ import annotations
 
+import argparse
+import sys
 import threading
 import time
 from typing import Any
@@ -142,3 +151,42 @@ class PolicyServer:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m s2a2_jax.export.server EXPORT_DIR [--host H] [--port P] [...]``: loads the
+    export folder as the runner's command line does (``--frontend``, ``--setup``,
+    ``--allow-frontend-mismatch``, ``--device``, ``--chunk-steps``...) and serves it until
+    interrupted. Bad input exits with 2 and a message naming it, before anything is served.
+    """
+    from s2a2_jax.export import runner  # torch: only the serving side needs it
+
+    p = argparse.ArgumentParser(
+        prog="python -m s2a2_jax.export.server",
+        description="Serve an exported policy to a robot over a websocket.",
+    )
+    runner.add_policy_arguments(p)
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (0.0.0.0: all)")
+    p.add_argument("--port", type=int, default=8765, help="port (0: any free port)")
+    args = p.parse_args(argv)
+    try:
+        policy = runner.policy_from_args(args)
+    except (OSError, ValueError) as e:
+        p.error(str(e))
+    server = PolicyServer(policy, host=args.host, port=args.port).start()
+    info = runner.describe(policy)
+    print(
+        f"serving {info['policy']} ({info['condition']}) from {args.export_dir} on "
+        f"ws://{args.host}:{server.port}; front-end {info['frontend']}, geometry "
+        f"{info['geometry']}",
+        flush=True,
+    )
+    try:
+        server._thread.join()
+    except KeyboardInterrupt:
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

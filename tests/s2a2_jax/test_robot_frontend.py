@@ -1,11 +1,13 @@
 """The robot path: an export carries its training front-end, the runner refuses another one unless
-asked, takes a calibration's geometry, and reads audio from a replayed 32-channel WAV whose
-features match the simulator's own."""
+asked (in Python and on the runner's and the server's command lines), takes a calibration's
+geometry (given, or the one the export carries), and reads audio from a replayed 32-channel WAV
+whose features match the simulator's own."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import numpy as np
@@ -21,7 +23,7 @@ torch.set_num_threads(1)
 from audio import arrays, calibration, frontend, room, sources  # noqa: E402
 from audio.replay import FileSource  # noqa: E402
 from s2a2_jax import frontend_record  # noqa: E402
-from s2a2_jax.export import convert  # noqa: E402
+from s2a2_jax.export import convert, runner  # noqa: E402
 from s2a2_jax.export.runner import S2A2Policy  # noqa: E402
 
 FS = 16000
@@ -50,7 +52,8 @@ def small_sim(size=16):
 
 @pytest.fixture(scope="module")
 def sim_export(tmp_path_factory):
-    """An ACT (ci preset, s2a2) exported with a simulator front-end record."""
+    """An ACT (ci preset, s2a2) exported with a simulator front-end record, for the rig
+    ``sim_circle`` (the training geometry itself: its ``setup.json`` changes no feature)."""
     cfg = policies.config("act", "ci", "s2a2")
     rng = np.random.default_rng(0)
     data = {k: np.asarray(v) * 1.5 + 0.2 for k, v in convert.example_inputs(cfg, 8, 7).items()}
@@ -59,7 +62,9 @@ def sim_export(tmp_path_factory):
     model = cfg.create(jax.random.key(0))
     rec = frontend_record.make(small_sim(), arrays.sim_layout(), "sim_circle", "test")
     dest = tmp_path_factory.mktemp("exp") / "sim"
-    convert.export_model(cfg, model, dest, onnx=False, check=False, frontend=rec)
+    convert.export_model(
+        cfg, model, dest, onnx=False, check=False, frontend=rec, setup="sim_circle"
+    )
     return cfg, dest, rec
 
 
@@ -68,6 +73,9 @@ def test_export_carries_the_training_frontend(sim_export):
     meta = json.loads((dest / "config.json").read_text())
     assert meta["audio"] == rec["audio"] and meta["geometry"] == rec["geometry"]
     assert meta["frontend"]["setup"] == "sim_circle"
+    # The rig's calibration travels as a setup file beside the training record.
+    assert meta["frontend"]["rig_setup"] == {"name": "sim_circle", "file": "setup.json"}
+    assert calibration.load_setup(dest / "setup.json") == calibration.load_setup("sim_circle")
     # No record given: the simulator's defaults, noted as assumed (never the real preset).
     plain = convert.export_meta(cfg)
     assert plain["audio"]["doa_normalization"] == "log_sum"
@@ -105,14 +113,116 @@ def test_sim_export_refuses_real_frontend_unless_asked(sim_export):
     assert a.shape == (cfg.d_action,) and np.all(np.isfinite(a))
 
 
-def test_calibration_replaces_geometry_not_normalization(sim_export):
-    _, dest, _ = sim_export
+def _two_arrays():
+    """The real rig with two of its four arrays (a valid setup that does not fit the policy)."""
+    return dataclasses.replace(
+        calibration.real_setup(), name="two", arrays=calibration.real_setup().arrays[:2]
+    )
+
+
+def test_calibration_replaces_geometry_not_normalization(sim_export, tmp_path):
+    cfg, dest, _ = sim_export
     pol = S2A2Policy.from_exported(dest, setup="real_rectangle", warmup=False)
     assert pol._frontend.fe.geometry == arrays.real_layout()
     assert pol.frontend_config == small_sim()
-    two = dataclasses.replace(calibration.real_setup(), arrays=calibration.real_setup().arrays[:2])
     with pytest.raises(ValueError, match="n_arrays=2; the policy was trained with 4"):
-        S2A2Policy.from_exported(dest, setup=two, warmup=False)
+        S2A2Policy.from_exported(dest, setup=_two_arrays(), warmup=False)
+    # Without setup=, the calibration the export carries (setup.json) is used ...
+    assert S2A2Policy.from_exported(dest, warmup=False).setup.name == "sim_circle"
+    copy = tmp_path / "export"
+    shutil.copytree(dest, copy)
+    base = calibration.load_setup("sim_circle")
+    turned = (dataclasses.replace(base.arrays[0], rotation_rad=0.1), *base.arrays[1:])
+    rig = dataclasses.replace(base, name="turned", arrays=turned)
+    calibration.save_setup(rig, copy / "setup.json")
+    pol = S2A2Policy.from_exported(copy, warmup=False)
+    assert pol.setup.name == "turned" and pol.frontend_config == small_sim()
+    want = frontend_record.geometry_dict(calibration.load_setup(copy / "setup.json").geometry)
+    assert pol.geometry == want and pol.geometry != frontend_record.geometry_dict(base.geometry)
+    # ... and without one, the training geometry.
+    (copy / "setup.json").unlink()
+    pol = S2A2Policy.from_exported(copy, warmup=False)
+    trained = json.loads((dest / "config.json").read_text())["geometry"]
+    assert pol.setup is None and pol.geometry == trained
+    # An export for a rig that does not fit the policy is refused before any work.
+    model = cfg.create(jax.random.key(0))
+    with pytest.raises(ValueError, match="n_arrays=2; the policy was trained with 4"):
+        convert.export_model(cfg, model, tmp_path / "no", frontend=None, setup=_two_arrays())
+    assert not (tmp_path / "no").exists()
+
+
+def _cli_error(capsys, main, argv) -> str:
+    """The message a command line exits with (status 2), one line."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    return " ".join(capsys.readouterr().err.split())
+
+
+def test_runner_command_line_refuses_real_frontend_unless_asked(sim_export, capsys):
+    _, dest, _ = sim_export
+    base = [str(dest), "--no-warmup"]
+    err = _cli_error(capsys, runner.main, [*base, "--frontend", "real"])
+    assert "'real' preset" in err and "training (custom)" in err
+    assert "doa_normalization" in err and "--allow-frontend-mismatch" in err
+    with pytest.warns(UserWarning, match="as asked"):
+        assert runner.main([*base, "--frontend", "real", "--allow-frontend-mismatch"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["frontend"]["preset"] == "real" and out["frontend"]["training_preset"] == "custom"
+    assert "doa_normalization" in out["frontend"]["differs_from_training"]
+    # The training front-end itself needs no flag; --setup names the rig's geometry.
+    assert runner.main([*base, "--setup", "real_rectangle", "--chunk-steps", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["frontend"]["differs_from_training"] == []
+    assert out["geometry"] == "setup 'real_rectangle'" and out["chunk_steps"] == 2
+
+
+def test_runner_command_line_bad_setup_names_it(sim_export, tmp_path, capsys):
+    _, dest, _ = sim_export
+    base = [str(dest), "--no-warmup"]
+    missing = tmp_path / "nowhere" / "my_rig.json"
+    err = _cli_error(capsys, runner.main, [*base, "--setup", str(missing)])
+    assert f"--setup {str(missing)!r}" in err and "not found" in err
+    broken = tmp_path / "broken.json"
+    broken.write_text("{not json")
+    err = _cli_error(capsys, runner.main, [*base, "--setup", str(broken)])
+    assert str(broken) in err and "cannot parse" in err
+    two = calibration.save_setup(_two_arrays(), tmp_path / "two.json")
+    err = _cli_error(capsys, runner.main, [*base, "--setup", str(two)])
+    assert "setup 'two' has n_arrays=2; the policy was trained with 4" in err
+    err = _cli_error(capsys, runner.main, [*base, "--setup", "real_rectangel"])
+    assert "real_rectangel" in err and "real_rectangle" in err
+    err = _cli_error(capsys, runner.main, [str(tmp_path), "--no-warmup"])
+    assert f"{tmp_path} is not an export folder" in err
+
+
+def test_server_command_line(sim_export, capsys, monkeypatch):
+    pytest.importorskip("msgpack")
+    from s2a2_jax.export import server
+
+    _, dest, _ = sim_export
+    base = [str(dest), "--no-warmup"]
+    err = _cli_error(capsys, server.main, [*base, "--frontend", "real"])
+    assert "'real' preset" in err and "--allow-frontend-mismatch" in err
+    err = _cli_error(capsys, server.main, [*base, "--setup", "/no/such/rig.json"])
+    assert "--setup '/no/such/rig.json'" in err
+    started = []
+
+    def start(self):  # no socket: the command line up to serving
+        started.append(self)
+        self._thread = __import__("threading").Thread(target=lambda: None)
+        self._thread.start()
+        return self
+
+    monkeypatch.setattr(server.PolicyServer, "start", start)
+    argv = [*base, "--frontend", "real", "--allow-frontend-mismatch", "--port", "0"]
+    with pytest.warns(UserWarning, match="as asked"):
+        assert server.main([*argv, "--setup", "real_rectangle", "--chunk-steps", "3"]) == 0
+    (srv,) = started
+    assert srv.policy.audio["doa_normalization"] == "relative_db"
+    assert srv.policy.setup.name == "real_rectangle" and srv.policy.chunk_steps == 3
+    assert srv.policy.frontend_config.map_height == small_sim().map_height  # policy's size
+    assert "serving act (s2a2)" in capsys.readouterr().out
 
 
 def test_wav_replay_through_runner_matches_simulator(sim_export, tmp_path):
