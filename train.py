@@ -11,9 +11,10 @@ Examples:
 ``--preset NAME`` (quick, ci, paper) sets consistent defaults; every flag given overrides them.
 ``--model.*`` sets fields of the policy's config, ``--audio.*`` the arrays, room and front-end.
 The stages after training (eval, analyze, export) read the run's saved config; only
-``--eval-episodes``, ``--video-episodes``, ``--export-dir``, ``--out-dir`` and ``--run-name`` may
-be given there. Compiled programs are cached in ``$XDG_CACHE_HOME/s2a2_jax/jax`` (else
-``~/.cache/s2a2_jax/jax``); ``S2A2_COMPILATION_CACHE=off`` disables it, a path moves it.
+``--eval-episodes``, ``--video-episodes``, ``--export-dir``, ``--setup`` (the robot rig's
+calibration, for the export), ``--out-dir`` and ``--run-name`` may be given there. Compiled
+programs are cached in ``$XDG_CACHE_HOME/s2a2_jax/jax`` (else ``~/.cache/s2a2_jax/jax``);
+``S2A2_COMPILATION_CACHE=off`` disables it, a path moves it.
 An error of the run (bad input or files, a NaN stop, a full disk) prints one line naming its
 cause and exits with 1; ``--debug`` (or ``S2A2_DEBUG=1``) shows the traceback instead.
 """

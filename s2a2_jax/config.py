@@ -69,7 +69,7 @@ AFTER_TRAIN: tuple[str, ...] = ("eval", "analyze", "export")
 #: the run's saved config.
 SAFE_AFTER_TRAIN = frozenset(
     "stage data_dir out_dir run_name resume overwrite eval_episodes video_episodes "
-    "export_dir table sweep".split()
+    "export_dir setup table sweep".split()
 )
 
 #: Paper (Appendix, simulation setup): demonstrations and training steps per task.
@@ -111,6 +111,7 @@ DEFAULTS: dict[str, Any] = dict(
     video_episodes=2,
     val_episodes=1,
     val_every=50,
+    setup="",
 )
 
 #: What each run preset changes in :data:`DEFAULTS`.
@@ -277,6 +278,12 @@ class RunConfig:
     """Evaluation episodes written to the run's video (0 to skip)."""
     export_dir: str = ""
     """Export destination for --stage export (default: <run>/export)."""
+    setup: Annotated[str | None, _flag("setup", "PATH")] = None
+    """--stage export only: the robot rig's calibration, a setup JSON (the format of
+    audio/setups/*.json) or a shipped setup's name (real_rectangle, sim_circle). Checked
+    against the policy (array counts, rate) and written into the export as setup.json, whose
+    geometry the runner then uses in place of the training geometry; it never changes the
+    front-end config (the normalization). Empty: none (the training geometry)."""
     audio: AudioSettings = AudioSettings()
     """Microphone arrays, room and audio front-end."""
     pretrained_backbone: str = ""
@@ -332,6 +339,11 @@ class RunConfig:
         if self.seed is not None and self.n_seeds is not None and self.seed + self.n_seeds > 2**32:
             raise ValueError(
                 f"--seed {self.seed} with --n-seeds {self.n_seeds} runs seeds past 2**32 - 1"
+            )
+        if self.setup and self.stage != "export":
+            raise ValueError(
+                f"--setup {self.setup!r} is the robot rig's calibration, read by --stage export "
+                f"only (stage {self.stage!r} simulates the arrays of --audio.*)"
             )
         if self.resume and self.overwrite:
             raise ValueError(
@@ -474,7 +486,7 @@ class RunConfig:
                 f"the run {saved.name!r} was trained with other settings: "
                 + "; ".join(conflicts)
                 + ". After training only --eval-episodes, --video-episodes, --export-dir, "
-                "--out-dir and --run-name may be given"
+                "--setup, --out-dir and --run-name may be given"
             )
         safe = {
             k: getattr(self, k)

@@ -494,12 +494,28 @@ def stage_export_dataset(cfg: RunConfig) -> Path:
 
 
 def stage_export(cfg: RunConfig) -> Path:
-    """Exports seed 0 of the run's latest checkpoint to PyTorch (and ONNX); returns the folder."""
+    """Exports seed 0 of the run's latest checkpoint to PyTorch (and ONNX); returns the folder.
+
+    ``--setup``: the rig's calibration, read first (a missing or invalid file fails naming
+    it), checked against the policy and written into the export (``convert.export_model``).
+
+    Raises:
+        ValueError: a ``--setup`` that is missing, unreadable or invalid, naming its value.
+    """
     from s2a2_jax.export import convert
 
+    setup = None
+    if cfg.setup:
+        from audio import calibration
+
+        try:
+            setup = calibration.load_setup(cfg.setup)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"--setup {cfg.setup!r}: {e}") from None
     dest = Path(cfg.export_dir) if cfg.export_dir else workspace.run_dir(cfg) / "export"
-    path = convert.export_run(workspace.run_dir(cfg), dest)
-    workspace.console().print(f"[green]exported[/] to {dest}")
+    path = convert.export_run(workspace.run_dir(cfg), dest, setup=setup)
+    rig = f" for the rig {setup.name!r} ({cfg.setup})" if setup is not None else ""
+    workspace.console().print(f"[green]exported[/] to {dest}{rig}")
     return path
 
 

@@ -158,3 +158,44 @@ def test_help_documents_every_flag():
         assert flag in out, flag
     # Every field has a docstring, which tyro shows as its help text.
     assert out.count("(default:") >= len(dataclasses.fields(RunConfig)) - 1
+
+
+def test_export_stage_takes_the_rig_setup(tmp_path, capsys, monkeypatch):
+    from pathlib import Path
+
+    from s2a2_jax import workspace
+    from s2a2_jax.config import RunConfig
+    from s2a2_jax.export import convert
+
+    saved = _saved_run(tmp_path)
+    base = ["--stage", "export", "--run-name", "X", "--out-dir", str(tmp_path)]
+    assert train.parse([*base, "--setup", "real_rectangle"]).setup == "real_rectangle"
+    assert train.parse(base).setup == ""
+    # A run saved before the field existed still loads and exports with a setup.
+    old = {k: v for k, v in saved.to_dict().items() if k != "setup"}
+    assert RunConfig.from_dict(old).resolve() == saved
+    workspace.write_json(tmp_path / "X" / workspace.RUN_CONFIG, old)
+    assert train.parse([*base, "--setup", "sim_circle"]).setup == "sim_circle"
+    seen = {}
+
+    def export_run(run_dir, dest, **kw):  # the export itself is tested in test_robot_frontend
+        seen.update(kw, run_dir=Path(run_dir))
+        return Path(dest)
+
+    monkeypatch.setattr(convert, "export_run", export_run)
+    # A missing or invalid setup file fails in one line naming it, before any export.
+    missing = tmp_path / "nowhere" / "my_rig.json"
+    assert train.main([*base, "--setup", str(missing)]) == 1
+    assert f"--setup {str(missing)!r}" in _err(capsys) and not seen
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "s2a2-array-setup", "version": 1}')
+    assert train.main([*base, "--setup", str(bad)]) == 1
+    err = _err(capsys)
+    assert f"--setup {str(bad)!r}" in err and "misses required keys" in err and not seen
+    # A good one reaches the export, read and validated.
+    assert train.main([*base, "--setup", "real_rectangle"]) == 0
+    assert seen["setup"].name == "real_rectangle" and seen["run_dir"] == tmp_path / "X"
+    # Only the export reads it.
+    with pytest.raises(SystemExit):
+        train.parse(["--stage", "train", "--setup", "real_rectangle"])
+    assert "read by --stage export only" in _err(capsys)
