@@ -11,16 +11,16 @@ dataset's ``frontend`` record names that config and geometry, so a policy traine
 (``train.py --stage train``) is exported with them. The source position is unknown for real
 demonstrations: ``source_pos`` is stored as zeros and ``source_active`` as False.
 
-:func:`read_lerobot_v3` reads a LeRobotDataset v3 folder (``meta/info.json``,
-``data/chunk-000/file-000.parquet`` with per-frame columns, ``videos/<camera>/chunk-000/
-file-000.mp4``) plus one WAV per episode (``<wav_dir>/episode_<index:06d>.wav``); it needs
-pyarrow and PyAV.
+:func:`read_lerobot_v3` reads a LeRobotDataset v3.0 folder with the repository's one LeRobot
+reader (``s2a2_jax.lerobot_import.iter_lerobot``: ``meta/info.json``, ``meta/episodes``, the
+``data/`` parquet files and the camera videos, every problem named by file and field) plus one
+WAV per episode (``<wav_dir>/episode_<index:06d>.wav``, or the folder's own ``audio/`` WAVs);
+it needs pyarrow and PyAV.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -213,46 +213,50 @@ def import_demos(
 
 def read_lerobot_v3(
     root: str | os.PathLike,
-    wav_dir: str | os.PathLike,
+    wav_dir: str | os.PathLike | None,
     cameras: list[str],
     *,
     state_key: str = "observation.state",
     action_key: str = "action",
+    fps: int | None = None,
 ) -> Iterator[DemoEpisode]:
-    """The episodes of a LeRobotDataset v3 folder with one WAV per episode.
+    """The episodes of a LeRobotDataset v3.0 folder with one WAV per episode, one at a time.
 
     Args:
-        root: the LeRobot folder (``meta/info.json``, ``data/chunk-*/file-*.parquet``,
-            ``videos/<camera>/chunk-*/file-*.mp4``).
+        root: the LeRobot folder (``meta/info.json``, ``meta/episodes/``, ``data/``,
+            ``videos/``), read by ``s2a2_jax.lerobot_import.iter_lerobot``.
         wav_dir: folder of ``episode_<index:06d>.wav`` (the WAV starts at the episode's
-            timestamp 0).
-        cameras: the video keys in the policy's camera order (e.g. front, side).
-        state_key, action_key: the parquet columns of state and action.
+            timestamp 0); None: each episode's WAV in the folder itself (``audio_path``, as
+            ``s2a2_jax.lerobot_export`` writes them).
+        cameras: the cameras in the policy's camera order, as ``observation.images.<name>``
+            video keys or their names (``front``, ``side``).
+        state_key, action_key: the per-frame features of state and action.
+        fps: the frame rate the folder must have (None: any; the timestamps place the audio).
 
     Yields:
-        :class:`DemoEpisode` per ``episode_index``, frames picked from the videos by the
-        parquet rows' order (the video holds the frames of the data file in row order).
+        :class:`DemoEpisode` per ``episode_index``, in that order.
+
+    Raises:
+        s2a2_jax.lerobot_layout.LeRobotFormatError: the folder is not a readable v3.0 dataset
+            (naming the file and field).
+        ValueError: an episode without a WAV (naming the path looked for).
     """
-    import pyarrow.parquet as pq
+    from s2a2_jax import lerobot_import
 
-    from s2a2_jax import video
-
-    root, wav_dir = Path(root), Path(wav_dir)
-    info = json.loads((root / "meta" / "info.json").read_text())
-    missing = [c for c in cameras if c not in info.get("features", {})]
-    if missing:
-        raise ValueError(f"{root}: cameras {missing} not in meta/info.json features")
-    for data_file in sorted((root / "data").glob("chunk-*/file-*.parquet")):
-        table = pq.read_table(data_file).to_pydict()
-        rel = data_file.relative_to(root / "data").with_suffix(".mp4")
-        vids = [video.read_mp4(root / "videos" / c / rel) for c in cameras]
-        ep_idx = np.asarray(table["episode_index"])
-        for e in np.unique(ep_idx):
-            rows = np.flatnonzero(ep_idx == e)
-            yield DemoEpisode(
-                frames=np.stack([v[rows] for v in vids], axis=1),
-                state=np.asarray([table[state_key][r] for r in rows], np.float32),
-                action=np.asarray([table[action_key][r] for r in rows], np.float32),
-                timestamps_s=np.asarray([table["timestamp"][r] for r in rows], np.float64),
-                wav=wav_dir / f"episode_{int(e):06d}.wav",
-            )
+    prefix = "observation.images."
+    names = tuple(c[len(prefix) :] if c.startswith(prefix) else c for c in cameras)
+    for ep in lerobot_import.iter_lerobot(
+        root, cameras=names, fps=fps, state_key=state_key, action_key=action_key
+    ):
+        e = ep.episode_index
+        wav = ep.wav_path if wav_dir is None else Path(wav_dir) / f"episode_{e:06d}.wav"
+        if wav is None or not Path(wav).is_file():
+            where = "the folder records none (pass wav_dir)" if wav is None else f"{wav} missing"
+            raise ValueError(f"{root}: episode {e} has no WAV: {where}")
+        yield DemoEpisode(
+            frames=np.stack([ep.frames[c] for c in names], axis=1),
+            state=ep.state,
+            action=ep.action,
+            timestamps_s=ep.timestamps,
+            wav=wav,
+        )

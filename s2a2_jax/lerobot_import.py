@@ -1,5 +1,7 @@
-"""Reading a LeRobotDataset v3.0 folder: per-episode arrays (:func:`read_lerobot`), and
-conversion into this repository's dataset format (:func:`import_dataset`).
+"""Reading a LeRobotDataset v3.0 folder: per-episode arrays (:func:`read_lerobot`; one at a time:
+:func:`iter_lerobot`), and conversion into this repository's dataset format
+(:func:`import_dataset`). ``s2a2_jax.import_demos`` reads teleoperated demonstrations with the
+same reader.
 
 The reader accepts folders written by :mod:`s2a2_jax.lerobot_export` and teleoperation
 recordings with the same keys (``observation.state``, ``action``,
@@ -16,6 +18,7 @@ import dataclasses
 import io
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +36,8 @@ class LeRobotEpisode:
         episode_index: its ``episode_index``.
         task: its (first) task string.
         timestamps: (T,) float64 seconds from the episode's start.
-        state: (T, D) float32 ``observation.state``.
-        action: (T, A) float32 ``action``.
+        state: (T, D) float32 ``observation.state`` (the state column read).
+        action: (T, A) float32 ``action`` (the action column read).
         frames: ``{camera: (T, H, W, 3) uint8}`` for each camera read (``"front"``, ``"side"``).
         wav_path: the episode's microphone WAV, or None.
         extra: the other per-frame features present, by key (for example
@@ -68,6 +71,8 @@ def read_lerobot(
     fps: int | None = L.FPS,
     episodes: list[int] | None = None,
     tolerance_s: float = 1e-3,
+    state_key: str = L.STATE,
+    action_key: str = L.ACTION,
 ) -> list[LeRobotEpisode]:
     """Reads the episodes of a LeRobotDataset v3.0 folder.
 
@@ -77,12 +82,44 @@ def read_lerobot(
         fps: the frame rate the folder must have (None: any).
         episodes: the ``episode_index`` values to read (None: all).
         tolerance_s: allowed deviation of a timestamp from ``frame_index / fps``.
+        state_key, action_key: the per-frame features read as the state and the action.
 
     Returns:
         The episodes, in ``episode_index`` order.
 
     Raises:
         LeRobotFormatError: naming the file and field of the first problem found.
+    """
+    return list(
+        iter_lerobot(
+            root,
+            cameras=cameras,
+            fps=fps,
+            episodes=episodes,
+            tolerance_s=tolerance_s,
+            state_key=state_key,
+            action_key=action_key,
+        )
+    )
+
+
+def iter_lerobot(
+    root: str | os.PathLike,
+    *,
+    cameras: tuple[str, ...] = ("front", "side"),
+    fps: int | None = L.FPS,
+    episodes: list[int] | None = None,
+    tolerance_s: float = 1e-3,
+    state_key: str = L.STATE,
+    action_key: str = L.ACTION,
+) -> Iterator[LeRobotEpisode]:
+    """:func:`read_lerobot` one episode at a time (its videos decoded when it is reached).
+
+    The folder-wide checks (``meta/info.json``, the totals, the columns) run when the first
+    episode is asked for; an episode's own checks when it is reached.
+
+    Raises:
+        LeRobotFormatError: as :func:`read_lerobot`.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -97,7 +134,7 @@ def read_lerobot(
         )
     rate = float(info["fps"])
     feats = info["features"]
-    for key in (L.STATE, L.ACTION, *(f"observation.images.{c}" for c in cameras)):
+    for key in (state_key, action_key, *(f"observation.images.{c}" for c in cameras)):
         if key not in feats:
             raise LeRobotFormatError(
                 f"{info_path}: field 'features.{key}' is missing (features present: "
@@ -131,7 +168,7 @@ def read_lerobot(
     tables = []
     for f in data_files:
         t = pq.read_table(f)
-        for k in (L.STATE, L.ACTION, "timestamp", "frame_index", "episode_index", "index"):
+        for k in (state_key, action_key, "timestamp", "frame_index", "episode_index", "index"):
             if k not in t.column_names:
                 raise LeRobotFormatError(f"{f}: column {k!r} is missing")
         tables.append(t.append_column("_file", pa.array([str(f)] * t.num_rows)))
@@ -144,7 +181,6 @@ def read_lerobot(
     index = table.column("index").to_numpy()
     order = np.argsort(index, kind="stable")
     want = None if episodes is None else set(int(e) for e in episodes)
-    out = []
     for r in rows:
         e = int(r["episode_index"])
         if want is not None and e not in want:
@@ -172,7 +208,7 @@ def read_lerobot(
         frames = {c: _camera(root, info, r, c, n, e) for c in cameras}
         extra = {}
         for k in ep.column_names:
-            if k in (L.STATE, L.ACTION, "_file") or k in L.DEFAULT_FEATURES:
+            if k in (state_key, action_key, "_file") or k in L.DEFAULT_FEATURES:
                 continue
             extra[k] = _column(ep.column(k), feats.get(k, {}))
         task = (r.get("tasks") or [""])[0]
@@ -182,20 +218,17 @@ def read_lerobot(
         wav_path = root / wav if wav else None
         if wav_path is not None and not wav_path.is_file():
             raise LeRobotFormatError(f"{wav_path}: missing (episode {e}'s field 'audio/path')")
-        out.append(
-            LeRobotEpisode(
-                episode_index=e,
-                task=task,
-                timestamps=ts,
-                state=_vectors(ep.column(L.STATE)),
-                action=_vectors(ep.column(L.ACTION)),
-                frames=frames,
-                wav_path=wav_path,
-                extra=extra,
-                columns={k: v for k, v in r.items() if k != "_file"},
-            )
+        yield LeRobotEpisode(
+            episode_index=e,
+            task=task,
+            timestamps=ts,
+            state=_vectors(ep.column(state_key)),
+            action=_vectors(ep.column(action_key)),
+            frames=frames,
+            wav_path=wav_path,
+            extra=extra,
+            columns={k: v for k, v in r.items() if k != "_file"},
         )
-    return out
 
 
 def _vectors(col) -> np.ndarray:

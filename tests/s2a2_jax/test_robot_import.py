@@ -1,5 +1,7 @@
-"""Real demonstrations in: a LeRobotDataset v3 folder + per-episode 32-channel WAVs written by
-the test, imported with the ``real`` preset and the rig's calibration, trained by ``train.py``."""
+"""Real demonstrations in: a LeRobotDataset v3.0 folder + per-episode 32-channel WAVs written by
+the test (as a recorder other than ours would: non-square cameras, no acoustic features), read
+with the repository's one LeRobot reader, imported with the ``real`` preset and the rig's
+calibration, trained by ``train.py``."""
 
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ pytest.importorskip("av")
 
 from audio import calibration  # noqa: E402
 from s2a2_jax import data, frontend_record, video  # noqa: E402
+from s2a2_jax import lerobot_layout as L  # noqa: E402
 from s2a2_jax.import_demos import import_demos, read_lerobot_v3  # noqa: E402
 
 T = 20
@@ -26,30 +29,58 @@ SIZE = 32
 
 
 def write_lerobot(root: Path, n_episodes=1, seed=0):
-    """A LeRobotDataset v3 folder (one data file, two videos) and its WAVs."""
+    """A LeRobotDataset v3.0 folder (one data file, one video per camera holding every episode
+    one after the other, the episodes table) and one WAV per episode under ``root/wavs``."""
     rng = np.random.default_rng(seed)
     n = T * n_episodes
-    feats = {c: {"dtype": "video", "shape": [48, 64, 3]} for c in CAMS}
-    feats.update({"observation.state": {"dtype": "float32", "shape": [9]}})
-    feats.update({"action": {"dtype": "float32", "shape": [9]}})
+    feats = {c: L.image_feature("video", 48, 64, 3) for c in CAMS}
+    feats[L.STATE] = L.vector_feature("float32", L.STATE_NAMES)
+    feats[L.ACTION] = L.vector_feature("float32", L.ACTION_NAMES)
+    feats.update(L.DEFAULT_FEATURES)
+    info = {
+        "codebase_version": L.CODEBASE_VERSION,
+        "fps": 30,
+        "total_episodes": n_episodes,
+        "total_frames": n,
+        "total_tasks": 1,
+        "chunks_size": L.CHUNKS_SIZE,
+        "data_path": L.DATA_PATH,
+        "video_path": L.VIDEO_PATH,
+        "features": feats,
+    }
     (root / "meta").mkdir(parents=True)
-    (root / "meta" / "info.json").write_text(
-        json.dumps({"codebase_version": "v3.0", "fps": 30, "features": feats})
-    )
+    (root / L.INFO_PATH).write_text(json.dumps(info))
     table = {
         "episode_index": np.repeat(np.arange(n_episodes), T),
         "frame_index": np.tile(np.arange(T), n_episodes),
-        "timestamp": np.tile(np.arange(T) / 30.0, n_episodes),
-        "observation.state": [rng.normal(size=9).astype(np.float32) for _ in range(n)],
-        "action": [rng.normal(size=9).astype(np.float32) for _ in range(n)],
+        "timestamp": np.tile(np.arange(T) / 30.0, n_episodes).astype(np.float32),
+        "index": np.arange(n),
+        "task_index": np.zeros(n, np.int64),
+        L.STATE: [rng.normal(size=9).astype(np.float32) for _ in range(n)],
+        L.ACTION: [rng.normal(size=9).astype(np.float32) for _ in range(n)],
     }
-    (root / "data" / "chunk-000").mkdir(parents=True)
-    pq.write_table(pa.table(table), root / "data" / "chunk-000" / "file-000.parquet")
+    data_file = root / L.DATA_PATH.format(chunk_index=0, file_index=0)
+    data_file.parent.mkdir(parents=True)
+    pq.write_table(pa.table(table), data_file)
+    episodes = {
+        "episode_index": list(range(n_episodes)),
+        "tasks": [["put the object that makes a sound into the box"]] * n_episodes,
+        "length": [T] * n_episodes,
+        "dataset_from_index": [e * T for e in range(n_episodes)],
+        "dataset_to_index": [(e + 1) * T for e in range(n_episodes)],
+    }
     for c in CAMS:
         frames = rng.integers(0, 256, (n, 48, 64, 3), dtype=np.uint8)
-        d = root / "videos" / c / "chunk-000"
-        d.mkdir(parents=True)
-        video.write_mp4(d / "file-000.mp4", frames, fps=30)
+        path = root / L.VIDEO_PATH.format(video_key=c, chunk_index=0, file_index=0)
+        path.parent.mkdir(parents=True)
+        video.write_mp4(path, frames, fps=30)
+        episodes[f"videos/{c}/chunk_index"] = [0] * n_episodes
+        episodes[f"videos/{c}/file_index"] = [0] * n_episodes
+        episodes[f"videos/{c}/from_timestamp"] = [e * T / 30 for e in range(n_episodes)]
+        episodes[f"videos/{c}/to_timestamp"] = [(e + 1) * T / 30 for e in range(n_episodes)]
+    ep_file = root / L.EPISODES_PATH.format(chunk_index=0, file_index=0)
+    ep_file.parent.mkdir(parents=True)
+    pq.write_table(pa.table(episodes), ep_file)
     wavs = root / "wavs"
     wavs.mkdir()
     for e in range(n_episodes):
@@ -57,6 +88,35 @@ def write_lerobot(root: Path, n_episodes=1, seed=0):
         x[:, 7] = 0.0  # a dead microphone
         sf.write(str(wavs / f"episode_{e:06d}.wav"), x, 16000, subtype="PCM_24")
     return table
+
+
+def test_read_lerobot_v3_episodes_through_the_shared_reader(tmp_path):
+    root = tmp_path / "lerobot"
+    table = write_lerobot(root, n_episodes=2)
+    eps = list(read_lerobot_v3(root, root / "wavs", ["front", "side"]))
+    assert len(eps) == 2
+    for e, ep in enumerate(eps):
+        rows = slice(e * T, (e + 1) * T)
+        assert ep.frames.shape == (T, 2, 48, 64, 3) and ep.frames.dtype == np.uint8
+        np.testing.assert_array_equal(ep.state, np.stack(table[L.STATE][rows]))
+        np.testing.assert_array_equal(ep.action, np.stack(table[L.ACTION][rows]))
+        np.testing.assert_allclose(ep.timestamps_s, np.arange(T) / 30.0, atol=1e-6)
+        assert ep.wav == root / "wavs" / f"episode_{e:06d}.wav"
+    # The cameras by their video keys read the same frames, in the order given.
+    swapped = next(read_lerobot_v3(root, root / "wavs", [CAMS[1], CAMS[0]]))
+    np.testing.assert_array_equal(swapped.frames[:, ::-1], eps[0].frames)
+    # A missing WAV or a damaged folder fails naming the path, or the file and the field.
+    (root / "wavs" / "episode_000001.wav").unlink()
+    with pytest.raises(ValueError, match="episode 1 has no WAV: .*episode_000001.wav missing"):
+        list(read_lerobot_v3(root, root / "wavs", ["front", "side"]))
+    with pytest.raises(ValueError, match="episode 0 has no WAV: the folder records none"):
+        list(read_lerobot_v3(root, None, ["front", "side"]))
+    with pytest.raises(L.LeRobotFormatError, match="features.observation.images.top"):
+        list(read_lerobot_v3(root, root / "wavs", ["front", "top"]))
+    ep_file = root / L.EPISODES_PATH.format(chunk_index=0, file_index=0)
+    ep_file.unlink()
+    with pytest.raises(L.LeRobotFormatError, match="meta/episodes: no chunk"):
+        list(read_lerobot_v3(root, root / "wavs", ["front", "side"]))
 
 
 @pytest.mark.slow
