@@ -133,6 +133,11 @@ class AudioConfig:
     """MUSIC denominator: ``"subspace"`` (``||E_n^H a||^2``, float32 parity with the float64
     reference also at sharp noise-free peaks) or ``"pair"`` (the microphone-pair quadratic form:
     one matmul, cheaper, about 1e-2 relative at such peaks). See ``audio.music``."""
+    music_eig: str = "eigh"
+    """Solver of MUSIC's noise subspace: ``"eigh"`` (``jnp.linalg.eigh``; the reference-parity
+    default), ``"jacobi"`` (parallel Jacobi sweeps; the same eigenvectors to float32 rounding) or
+    ``"subspace_iter"`` (orthogonal iteration of the signal subspace, the fastest; the spectrum
+    changes by a few per cent where fewer sources sound than ``num_src``). See ``audio.music``."""
     nmf_precision: str = "highest"
     """Matmul precision of the NMF and the masked resynthesis: ``"highest"`` (float32) or a
     tensor-core emulation of float32 (``"bf16x6"``, ``"bf16x3"``, ``"tf32x3"`` on GPUs only; see
@@ -148,6 +153,7 @@ class AudioConfig:
         check_choice("peak_mode", self.peak_mode, spotforming.PEAK_MODES)
         check_choice("spec_normalization", self.spec_normalization, spotforming.SPEC_NORMALIZATIONS)
         check_choice("music_form", self.music_form, music.FORMS)
+        check_choice("music_eig", self.music_eig, music.EIG_METHODS)
         check_choice("nmf_precision", self.nmf_precision, nmf_lib.PRECISIONS)
         if self.nfft < 2 or self.nfft % 2 or self.hop < 1 or self.nfft % self.hop:
             raise ValueError(f"need an even nfft divisible by hop, got {self.nfft}, {self.hop}")
@@ -355,9 +361,9 @@ class FrontEnd:
         """
         cfg = self.config
         if cfg.music_form == "subspace":
-            en = music.noise_subspace(X, self.bins, cfg.num_src)
+            en = music.noise_subspace(X, self.bins, cfg.num_src, cfg.music_eig)
             return music.spectrum_subspace(en, self.steering_table(), cfg.frequency_normalization)
-        trace, feats = music.noise_projector_features(X, self.bins, cfg.num_src)
+        trace, feats = music.noise_projector_features(X, self.bins, cfg.num_src, cfg.music_eig)
         return music.spectrum_from_features(
             trace, feats, self.steering_table(), cfg.frequency_normalization
         )

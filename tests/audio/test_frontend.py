@@ -227,3 +227,67 @@ def test_any_number_of_arrays_builds():
         assert fe.init(3)["H"].shape == (3, 50, n * cfg.n_frames)
     with pytest.raises(ValueError, match="num_src"):
         frontend.FrontEnd(dataclasses.replace(cfg, num_src=8), arrays.sim_layout())
+
+
+def _free_field_windows(geom, positions, rng):
+    """(n, n_mics, FS) windows: a chirp or a buzz from each position, free field, -30 dB noise."""
+    f = np.fft.rfftfreq(FS, 1 / FS)
+    out = []
+    for i, p in enumerate(positions):
+        s = (chirp_call if i % 2 else buzz)(rng, FS)
+        d = np.linalg.norm(geom.mic_pos - p, axis=-1)[:, None]
+        x = np.fft.irfft(np.fft.rfft(s)[None] * np.exp(-2j * np.pi * f * d / 343.0) / d, n=FS)
+        out.append(x + rng.standard_normal(x.shape) * np.std(x) * 10 ** (-30 / 20))
+    return np.stack(out).astype(np.float32)
+
+
+def test_music_eig_options_agree_with_eigh_on_a_synthesized_scene():
+    """The optional noise-subspace solvers against the default eigh, through the front-end's MUSIC
+    and DOA map (sim preset: num_src = 3 for one sounding source). Jacobi: the same to 2e-3 of
+    the peak; subspace iteration (its unconverged noise directions): 10 % of the peak. Both: the
+    DOA peak at the same azimuth on every array, the map peak at the same pixel."""
+    from audio import spatial_map
+    from audio import stft as stft_lib
+
+    geom = arrays.sim_layout()
+    rng = np.random.default_rng(3)
+    pos = np.array([[5.12, 4.93, 0.75], [4.85, 5.1, 0.75]])
+    win = _free_field_windows(geom, pos, rng)
+    base = frontend.AudioConfig.preset("sim")
+    out = {}
+    for eig in ("eigh", "jacobi", "subspace_iter"):
+        cfg = dataclasses.replace(base, music_eig=eig)
+        fe = frontend.FrontEnd(cfg, geom)
+
+        @jax.jit
+        def doa(w, fe=fe, cfg=cfg):
+            X = stft_lib.stft(frontend.condition_window(w), cfg.nfft, cfg.hop, cfg.stft_window)
+            X = X.reshape(w.shape[0], geom.n_arrays, -1, cfg.n_bins, cfg.n_frames)
+            P = fe.doa_spectrum(X)
+            Pbar = spatial_map.normalize_doa(
+                P, cfg.doa_normalization, cfg.noise_floor_percentile, cfg.dynamic_range_db
+            )
+            return P, Pbar, spatial_map.project(Pbar, fe.tables, cfg.map_height, cfg.map_width)
+
+        out[eig] = [np.asarray(v) for v in doa(win)]
+    P0, Pbar0, S0 = out["eigh"]
+    true_az = np.arctan2(*(pos[:, None, :2] - geom.centers[None, :, :2]).transpose(2, 0, 1)[::-1])
+    err = np.angle(np.exp(1j * (np.deg2rad(P0.argmax(-1)) - true_az)))
+    assert np.abs(np.rad2deg(err)).max() < 3  # the scene localizes
+    for eig, tol in (("jacobi", 2e-3), ("subspace_iter", 0.1)):
+        P, Pbar, S = out[eig]
+        assert np.abs(P - P0).max() <= tol * P0.max(), eig
+        assert np.abs(Pbar - Pbar0).max() <= tol * Pbar0.max(), eig
+        assert np.abs(S - S0).max() <= tol * S0.max(), eig
+        np.testing.assert_array_equal(P.argmax(-1), P0.argmax(-1))
+        peak = lambda s: np.unravel_index(s.sum(-1).reshape(len(s), -1).argmax(-1), s.shape[1:3])
+        np.testing.assert_array_equal(peak(S), peak(S0))
+
+
+def test_music_eig_config_errors():
+    sim = frontend.AudioConfig.preset("sim")
+    assert sim.music_eig == "eigh"  # the default keeps reference parity
+    with pytest.raises(ValueError, match=r"music_eig 'qr'; valid: eigh, subspace_iter, jacobi"):
+        dataclasses.replace(sim, music_eig="qr")
+    with pytest.raises(ValueError, match="did you mean 'jacobi'"):
+        frontend.AudioConfig(music_eig="jacoby")

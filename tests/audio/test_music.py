@@ -140,3 +140,61 @@ def test_music_pair_form_matches_on_noisy_input(rng):
     np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-4)
     with pytest.raises(ValueError, match="form"):
         music.music_spectrum(X, mic_xy, 16000, 512, 3, bins, az, form="quad")
+
+
+@pytest.mark.parametrize("eig", ["jacobi", "subspace_iter"])
+def test_music_eig_options_keep_parity_when_num_src_matches(rng, eig):
+    """The faster noise-subspace solvers keep 1e-4 parity when num_src is the number of sources
+    (also at the sharp noise-free peaks); Jacobi also on pure noise, where its eigenvectors are
+    those of eigh."""
+    import pyroomacoustics as pra
+
+    ang = np.arange(8) * 2 * np.pi / 8
+    mic_xy = 0.035 * np.stack([np.cos(ang), np.sin(ang)], -1) + np.array([5.3, 5.0])
+    az = music.default_azimuths(360)
+    bins = music.freq_bins_from_range((1000.0, 6000.0), 16000, 512)
+    for deg in ([120.4], [40.3, 166.3]):
+        X = _plane_waves(rng, mic_xy, np.deg2rad(deg))
+        ref = _pra_values(mic_xy, X, len(deg), bins, az, False)
+        got = music.music_spectrum(
+            X.astype(np.complex64), mic_xy, 16000, 512, len(deg), bins, az, eig=eig
+        )
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-4)
+    if eig == "jacobi":
+        x = rng.standard_normal((8, 3000))
+        X = np.transpose(pra.transform.stft.analysis(x.T, 512, 256), (2, 1, 0))
+        ref = _pra_values(mic_xy, X, 3, bins, az, False)
+        got = music.music_spectrum(X.astype(np.complex64), mic_xy, 16000, 512, 3, bins, az, eig=eig)
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-4)
+
+
+def test_noise_basis_options_are_orthonormal_and_finite(rng):
+    """Every solver returns orthonormal columns, also for a zero and a rank-one covariance and for
+    an odd number of microphones (Jacobi pads)."""
+    a = np.exp(1j * np.arange(7) * 0.7)[:, None]
+    x = rng.standard_normal((4, 7, 30)) + 1j * rng.standard_normal((4, 7, 30))
+    R = np.concatenate([np.zeros((1, 7, 7)), (a @ a.conj().T)[None], x @ x.conj().swapaxes(1, 2)])
+    R = R.astype(np.complex64)
+    ref = np.linalg.eigh(R.astype(np.complex128)[3:])[1][..., :5]
+    for eig in music.EIG_METHODS:
+        E = np.asarray(music.noise_basis(R, 2, eig))
+        assert E.shape == (6, 7, 5) and np.all(np.isfinite(E)), eig
+        gram = E.conj().swapaxes(-1, -2) @ E
+        np.testing.assert_allclose(gram, np.broadcast_to(np.eye(5), gram.shape), atol=1e-5)
+        # Same subspace as float64 eigh where the eigenvalues are separated (random R).
+        if eig != "subspace_iter":  # (its start vectors converge slowly for noise-only R)
+            proj = E[3:] @ E[3:].conj().swapaxes(-1, -2)
+            np.testing.assert_allclose(proj, ref @ ref.conj().swapaxes(-1, -2), atol=1e-4)
+    with pytest.raises(ValueError, match="allowed.*eigh.*subspace_iter.*jacobi"):
+        music.noise_basis(R, 2, "qr")
+    with pytest.raises(ValueError, match="eigensolver"):
+        music.music_spectrum(
+            np.zeros((8, 257, 4), np.complex64),
+            np.zeros((8, 2)),
+            16000,
+            512,
+            3,
+            [10],
+            music.default_azimuths(36),
+            eig="lapack",
+        )
