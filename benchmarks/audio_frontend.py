@@ -8,6 +8,7 @@ Usage::
     python -m benchmarks.audio_frontend --batches 1,64,512,1024,4096 --chunk 1024   # GPU
     python -m benchmarks.audio_frontend --accuracy --n-positions 50
     python -m benchmarks.audio_frontend --music-form pair --nmf-precision bf16x6   # fast options
+    python -m benchmarks.audio_frontend --music-eig subspace_iter                 # fast MUSIC
 
 The reference is the same pipeline built from ``pyroomacoustics.doa.MUSIC``,
 ``sklearn.decomposition.NMF`` (warm start, 15 iterations), pyroomacoustics' STFT and numpy/scipy,
@@ -282,6 +283,7 @@ def real_one_core(args) -> dict:
         "intra_op_parallelism_threads=1"
     ).strip()
     cmd = [sys.executable, "-m", "benchmarks.audio_frontend", "--_real-child"]
+    cmd += ["--music-eig", args.music_eig]
     if hasattr(os, "sched_setaffinity"):
         cmd = ["taskset", "-c", "0", *cmd] if _has_taskset() else cmd
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -298,13 +300,15 @@ def _has_taskset() -> bool:
     return which("taskset") is not None
 
 
-def _real_child():
+def _real_child(args):
+    import dataclasses
+
     import jax
 
     from audio import arrays, frontend
     from benchmarks._harness import time_fn
 
-    cfg = frontend.AudioConfig.preset("real")
+    cfg = dataclasses.replace(frontend.AudioConfig.preset("real"), music_eig=args.music_eig)
     geom = arrays.real_layout(center_xy=(5.0, 5.0), z=0.75)
     rng = np.random.default_rng(0)
     win = render(geom, [random_table_position(rng, radius=0.4)], [chirp_call(rng, FS + 6000)])
@@ -460,12 +464,17 @@ def main(argv=None):
     ap.add_argument("--music-bin-step", type=int, default=1, help="AudioConfig.music_bin_step")
     ap.add_argument("--music-form", default="subspace", help="AudioConfig.music_form")
     ap.add_argument("--nmf-precision", default="highest", help="AudioConfig.nmf_precision")
+    ap.add_argument(
+        "--music-eig",
+        default="eigh",
+        help="AudioConfig.music_eig (also for the one-core robot preset run)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="audio_frontend", help="results JSON name")
     ap.add_argument("--_real-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._real_child:
-        return _real_child()
+        return _real_child(args)
 
     import dataclasses
 
@@ -486,6 +495,7 @@ def main(argv=None):
         batch_chunk=args.chunk,
         music_bin_step=args.music_bin_step,
         music_form=args.music_form,
+        music_eig=args.music_eig,
         nmf_precision=args.nmf_precision,
     )
     geom = arrays.sim_layout()

@@ -1,18 +1,22 @@
 """Stage-by-stage profile of the audio front-end (sim preset): where an update's time goes.
 
 Each stage runs as its own jitted function on the previous stage's (precomputed, device-resident)
-output, for the whole batch: STFT, covariances, eigendecomposition (noise subspace),
-pseudo-spectrum, DOA normalization + projection to the map, peak finding, delay-and-sum, the
-warm-started NMF, mask + resynthesis + log spectrogram + resize, and the whole warm update.
+output, for the whole batch: STFT, covariances, eigendecomposition (the noise subspace, by the
+solver of ``--music-eig``), pseudo-spectrum, DOA normalization + projection to the map, peak
+finding, delay-and-sum, the warm-started NMF, mask + resynthesis + log spectrogram + resize, and
+the whole warm update.
 Every timing is the median of ``--n-repeat`` runs synchronised with ``jax.block_until_ready``;
 XLA's cost analysis (FLOPs and bytes accessed per environment) is recorded next to it. The
-results JSON is rewritten after every measured stage, so a run cut short keeps what it measured.
+results JSON is rewritten after every measured stage, so a run cut short keeps what it measured;
+a stage that fails (e.g. out of memory at a large batch) records its error there, the stages that
+need its output record that they were skipped, and the run goes on.
 
 Usage::
 
     python3 benchmarks/audio_profile.py --batches 4                       # CPU smoke run
     python3 benchmarks/audio_profile.py --batches 256,1024,4096           # GPU
     python3 benchmarks/audio_profile.py --batches 1024 --music-form pair --trace-dir /tmp/trace
+    python3 benchmarks/audio_profile.py --batches 1024 --music-eig subspace_iter
 
 Windows are synthesized here (a chirp or a buzz from a random table position, delayed and
 attenuated per microphone in the frequency domain, plus -30 dB noise), so no room renderer is
@@ -101,7 +105,7 @@ def build_stages(fe):
         return music.covariances(X, fe.bins)
 
     def eigh(R):
-        return jnp.linalg.eigh(R)[1][..., : m - cfg.num_src]
+        return music.noise_basis(R, cfg.num_src, cfg.music_eig)
 
     def spectrum(En):
         if cfg.music_form == "subspace":
@@ -170,21 +174,53 @@ def build_stages(fe):
     }
 
 
+def _failure(e: BaseException) -> str:
+    return f"{type(e).__name__}: {e}"[:400]
+
+
 def profile_batch(args, fe, windows, b: int, record) -> None:
-    """Times every stage and the whole update at batch ``b``; ``record(key, value)`` saves."""
+    """Times every stage and the whole update at batch ``b``; ``record(key, value)`` saves.
+
+    A stage that fails (out of memory, a compile or cuFFT-plan failure at a large batch) records
+    ``{"error": ...}``; the stages that need its outputs record ``{"skipped": ...}`` instead of
+    running, and the others go on.
+    """
     import jax
     import jax.numpy as jnp
 
     from benchmarks._harness import time_fn
 
+    def report(name, entry):
+        record(f"{b}/{name}", entry)
+        if "median_s" in entry:
+            msg = f"{entry['median_s'] * 1e3:9.3f} ms"
+        else:
+            msg = f"{'failed' if 'error' in entry else 'skipped'}: " + (
+                entry.get("error") or entry.get("skipped", "")
+            )
+        print(f"batch {b} {name:12s} {msg}", flush=True)
+
     w = jnp.asarray(windows)[jnp.arange(b) % len(windows)]
     update = jax.jit(fe.update)
-    state, _ = update(fe.init(b), w)  # first update (initial NMF) -> the warm state
-    jax.block_until_ready(state)
-    vals = {"window": w, "W_prev": state["W"], "H_prev": state["H"]}
+    vals = {"window": w}
+    missing: dict[str, str] = {}  # value name -> the stage that failed to make it
+    try:  # first update (initial NMF) -> the warm state
+        state, _ = update(fe.init(b), w)
+        jax.block_until_ready(state)
+        vals.update(W_prev=state["W"], H_prev=state["H"])
+    except Exception as e:  # e.g. out of memory at a large batch
+        state = None
+        report("init", {"error": _failure(e)})
+        missing.update(W_prev="init", H_prev="init")
     stages = build_stages(fe)
     for name in args.stages:
         fn, ins, outs = stages[name]
+        lacking = [k for k in ins if k not in vals]
+        if lacking:
+            why = ", ".join(f"{k} (stage {missing.get(k, '?')} failed)" for k in lacking)
+            missing.update({k: missing.get(lacking[0], "?") for k in outs})
+            report(name, {"skipped": f"needs {why}"})
+            continue
         jfn = jax.jit(fn)
         xs = [vals[k] for k in ins]
         try:
@@ -196,22 +232,20 @@ def profile_batch(args, fe, windows, b: int, record) -> None:
             entry = {**t, **{k: v / b for k, v in c.items() if k in ("flops", "bytes")}}
             entry.update({k: v for k, v in c.items() if k == "cost_error"})
         except Exception as e:  # e.g. out of memory at a large batch: record, go on
-            entry = {"error": repr(e)[:400]}
-        record(f"{b}/{name}", entry)
-        print(
-            f"batch {b} {name:12s} {entry.get('median_s', float('nan')) * 1e3:9.3f} ms", flush=True
-        )
+            entry = {"error": _failure(e)}
+            missing.update({k: name for k in outs})
+        report(name, entry)
     del vals
+    if state is None:
+        report("update", {"skipped": "needs the warm state (stage init failed)"})
+        return
     try:
         t = time_fn(lambda s, x: update(s, x)[1], state, w, n_repeat=args.n_repeat)
         entry = {**t, "updates_per_s": b / t["median_s"]}
-    except Exception as e:  # pragma: no cover
-        entry = {"error": repr(e)[:400]}
-    record(f"{b}/update", entry)
-    print(
-        f"batch {b} {'update':12s} {entry.get('median_s', float('nan')) * 1e3:9.3f} ms", flush=True
-    )
-    if args.trace_dir:
+    except Exception as e:
+        entry = {"error": _failure(e)}
+    report("update", entry)
+    if args.trace_dir and "error" not in entry:
         trace_batch(args, fe, state, w, b)
 
 
@@ -250,8 +284,10 @@ def summary_rows(results: dict, batches) -> list[list]:
                     b / e["median_s"],
                 ]
             )
-        if total:
-            rows.append([b, "sum of stages", stage_sum * 1e3, 100.0, 0.0, 0.0, b / stage_sum])
+        if total and stage_sum:
+            every = all("median_s" in results.get(f"{b}/{s}", {}) for s in STAGES)
+            label = "sum of stages" if every else "sum of measured stages"
+            rows.append([b, label, stage_sum * 1e3, 100.0, 0.0, 0.0, b / stage_sum])
     return rows
 
 
@@ -262,6 +298,7 @@ def main(argv=None):
     ap.add_argument("--stages", default=",".join(STAGES), help="comma-separated stage subset")
     ap.add_argument("--music-form", default="subspace", help="AudioConfig.music_form")
     ap.add_argument("--nmf-precision", default="highest", help="AudioConfig.nmf_precision")
+    ap.add_argument("--music-eig", default="eigh", help="AudioConfig.music_eig")
     ap.add_argument(
         "--chunk",
         type=int,
@@ -290,6 +327,7 @@ def main(argv=None):
         frontend.AudioConfig.preset("sim"),
         music_form=args.music_form,
         nmf_precision=args.nmf_precision,
+        music_eig=args.music_eig,
         batch_chunk=chunk,
     )
     geom = arrays.sim_layout()
@@ -308,7 +346,8 @@ def main(argv=None):
     payload["wall_s"] = time.perf_counter() - t0
     write_json(args.out, payload)
     print_table(
-        f"audio front-end stages (music_form={cfg.music_form}, nmf_precision={cfg.nmf_precision})",
+        f"audio front-end stages (music_form={cfg.music_form}, music_eig={cfg.music_eig}, "
+        f"nmf_precision={cfg.nmf_precision})",
         ["batch", "stage", "ms", "% of stages", "MFLOP/env", "MB/env", "env/s"],
         summary_rows(results, batches),
     )
