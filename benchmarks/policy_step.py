@@ -7,7 +7,12 @@ Diffusion the full 100-step DDPM loop). The model FLOPs per call come from XLA's
 the compiled program; utilization = FLOPs / median time / the device's dense peak for the dtype
 (H100 SXM: 989 TFLOP/s bf16, 495 TFLOP/s TF32; unknown devices: not reported). XLA counts a
 ``lax.scan``/while body once, so Diffusion's sampling FLOPs (a 100-step loop) are a per-step
-figure, not per chunk. ``compile_s`` in the JSON is the first call after an explicit AOT compile.
+figure, not per chunk. ``compile_s`` in the JSON is the first call after an explicit AOT compile,
+whose own wall time is ``aot_compile_s``.
+
+Each row is printed as soon as it is measured and the results JSON is rewritten after every row
+(a run cut short keeps what it measured); a row that fails (e.g. out of memory) records its error
+and the run goes on.
 
 Reference (:data:`LEROBOT_H100_ACT`): LeRobot 0.6.1's ACT at the paper's config (two 224 x 224
 cameras, chunk 100, fp32, baseline inputs) on one H100, eager; the target is 3x faster than it.
@@ -25,6 +30,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -87,7 +93,9 @@ def bench_train(cfg, batch_size, n_repeat):
 
     jstep = jax.jit(step, donate_argnums=(0, 1, 2))
     key = jax.random.key(2)
+    t0 = time.perf_counter()
     compiled = jstep.lower(params, opt_state, rest, batch, key).compile()
+    aot_s = time.perf_counter() - t0
     flops = flops_of(compiled)
     state = {"p": params, "o": opt_state, "r": rest}
 
@@ -98,6 +106,7 @@ def bench_train(cfg, batch_size, n_repeat):
         return loss
 
     t = time_fn(run, n_repeat=n_repeat, n_warmup=2)
+    t["aot_compile_s"] = aot_s
     n_params = base.count_params(params)
     return t, flops, n_params
 
@@ -107,9 +116,12 @@ def bench_infer(cfg, batch_size, n_repeat):
     graphdef, params, rest = base.split(model)
     obs = cfg.fake_obs(batch_size, jax.random.key(1))
     f = jax.jit(lambda p, r, o, k: base.sample_fn(graphdef, p, r, o, k))
+    t0 = time.perf_counter()
     compiled = f.lower(params, rest, obs, jax.random.key(2)).compile()
+    aot_s = time.perf_counter() - t0
     flops = flops_of(compiled)
     t = time_fn(compiled, params, rest, obs, jax.random.key(2), n_repeat=n_repeat, n_warmup=2)
+    t["aot_compile_s"] = aot_s
     return t, flops
 
 
@@ -144,18 +156,53 @@ def main(argv=None):
     kind = jax.devices()[0].device_kind
 
     rows, results = [], []
+    payload = {"preset": preset, "tf32": not a.no_tf32, "results": results}
+    columns = [
+        "policy",
+        "condition",
+        "dtype",
+        "what",
+        "batch",
+        "median ms",
+        "steps|actions /s",
+        "TFLOP/call",
+        "util",
+        "x LeRobot",
+    ]
+
+    def emit(row, result):
+        """Prints one measured row at once and rewrites the JSON: a killed run keeps it."""
+        rows.append(row)
+        results.append(result)
+        cells = [f"{c}={_fmt_cell(v)}" for c, v in zip(columns, row, strict=True)]
+        cells.append(f"aot_compile_s={result['aot_compile_s']:.1f}")
+        print("  ".join(cells), flush=True)
+        write_json("policy_step", payload)
+
+    def failed(what, e, **key):
+        msg = f"{type(e).__name__}: {e}"[:400]
+        print(f"{' '.join(str(v) for v in key.values())} {what}: failed: {msg}", flush=True)
+        results.append(dict(**key, kind=what, error=msg))
+        write_json("policy_step", payload)
+
     for name in [n for n in a.policies.split(",") if n]:
         for cond in [c for c in a.conditions.split(",") if c]:
             for dtype in dtypes:
                 cfg = policies.config(name, preset, cond, dtype=dtype)
                 peak = peak_tflops(dtype)
                 for b in train_batches:
-                    t, flops, n_params = bench_train(cfg, b, n_repeat)
+                    key = dict(policy=name, condition=cond, dtype=dtype, batch=b)
+                    print(f"{name} {cond} {dtype} train batch {b}: compiling...", flush=True)
+                    try:
+                        t, flops, n_params = bench_train(cfg, b, n_repeat)
+                    except Exception as e:  # e.g. out of memory: record it, go on
+                        failed("train", e, **key)
+                        continue
                     ms = t["median_s"] * 1e3
                     util = flops / t["median_s"] / (peak * 1e12) if flops and peak else None
                     ref = LEROBOT_H100_ACT["train_ms"].get(b) if name == "act" else None
                     ratio = ref / ms if ref and "H100" in kind and preset == "paper" else None
-                    rows.append(
+                    emit(
                         [
                             name,
                             cond,
@@ -167,9 +214,7 @@ def main(argv=None):
                             (flops or 0) / 1e12,
                             util or 0.0,
                             ratio or 0.0,
-                        ]
-                    )
-                    results.append(
+                        ],
                         dict(
                             policy=name,
                             condition=cond,
@@ -182,18 +227,24 @@ def main(argv=None):
                             lerobot_ms=ref,
                             speedup=ratio,
                             **t,
-                        )
+                        ),
                     )
                 if a.skip_infer:
                     continue
                 for b in infer_batches:
-                    t, flops = bench_infer(cfg, b, n_repeat)
+                    key = dict(policy=name, condition=cond, dtype=dtype, batch=b)
+                    print(f"{name} {cond} {dtype} infer batch {b}: compiling...", flush=True)
+                    try:
+                        t, flops = bench_infer(cfg, b, n_repeat)
+                    except Exception as e:  # e.g. out of memory: record it, go on
+                        failed("infer", e, **key)
+                        continue
                     ms = t["median_s"] * 1e3
                     per_action = ms / cfg.n_action_steps
                     util = flops / t["median_s"] / (peak * 1e12) if flops and peak else None
                     ref = LEROBOT_H100_ACT["infer_ms"].get(b) if name == "act" else None
                     ratio = ref / ms if ref and "H100" in kind and preset == "paper" else None
-                    rows.append(
+                    emit(
                         [
                             name,
                             cond,
@@ -205,9 +256,7 @@ def main(argv=None):
                             (flops or 0) / 1e12,
                             util or 0.0,
                             ratio or 0.0,
-                        ]
-                    )
-                    results.append(
+                        ],
                         dict(
                             policy=name,
                             condition=cond,
@@ -220,25 +269,14 @@ def main(argv=None):
                             lerobot_ms=ref,
                             speedup=ratio,
                             **t,
-                        )
+                        ),
                     )
-    print_table(
-        f"policy_step (preset {preset})",
-        [
-            "policy",
-            "condition",
-            "dtype",
-            "what",
-            "batch",
-            "median ms",
-            "steps|actions /s",
-            "TFLOP/call",
-            "util",
-            "x LeRobot",
-        ],
-        rows,
-    )
-    write_json("policy_step", {"preset": preset, "tf32": not a.no_tf32, "results": results})
+    print_table(f"policy_step (preset {preset})", columns, rows)
+    write_json("policy_step", payload)
+
+
+def _fmt_cell(v) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
 if __name__ == "__main__":
