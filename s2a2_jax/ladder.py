@@ -35,11 +35,17 @@ import numpy as np
 from s2a2_jax import vocab
 
 RUNGS = {"oracle": "1", "oracle_blind": "1b", "oracle_heard": "1b"}
-#: Training settings per policy for the vector-only conditions on a CPU.
+#: :attr:`LadderConfig.eval_on` choices.
+EVAL_ON = ("new", "demos")
+#: Training settings per policy for the vector-only conditions on a CPU: a cosine schedule
+#: (fits more precisely at the end of a short run than ACT's constant rate) and, for ACT, no
+#: dropout (on 23 numbers of input it only blurs the fit).
 POLICY_SETTINGS = {
-    "act": dict(policy_preset="quick", steps=2500, batch_size=32, lr_scale=5.0),
-    "diffusion": dict(policy_preset="quick", steps=2500, batch_size=32, lr_scale=1.0),
-}
+    "act": dict(policy_preset="quick", steps=10_000, batch_size=32, lr_scale=5.0,
+                lr_schedule="cosine", model={"dropout": 0.0}),
+    "diffusion": dict(policy_preset="quick", steps=10_000, batch_size=32, lr_scale=1.0,
+                      lr_schedule="cosine"),
+}  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,7 +55,7 @@ class LadderConfig:
     tasks: tuple[str, ...] = ("localization", "li")
     policies: tuple[str, ...] = ("act", "diffusion")
     conditions: tuple[str, ...] = vocab.DIAGNOSTIC_CONDITIONS
-    episodes: int = 50
+    episodes: int = 100
     """Demonstrations per task (li: twice as many)."""
     eval_episodes: int = 20
     episode_steps: int = 400
@@ -57,6 +63,11 @@ class LadderConfig:
     steps: int | None = None
     """Training steps (None: :data:`POLICY_SETTINGS`)."""
     replay_episodes: int = 2
+    eval_on: str = "new"
+    """Where evaluation episodes start: ``new`` (fresh scenes, as ``train.py`` evaluates: the
+    rung's figure) or ``demos`` (the reset keys of the training demonstrations: no
+    generalization asked, so a small run proves the closed loop itself: normalization, chunk
+    execution, ensembling, gripper units, success detection)."""
     data_dir: str = "data/ladder"
     out_dir: str = "runs/ladder"
     seed: int = 0
@@ -66,6 +77,7 @@ class LadderConfig:
             ("task", self.tasks, vocab.TASKS),
             ("policy", self.policies, tuple(POLICY_SETTINGS)),
             ("condition", self.conditions, vocab.DIAGNOSTIC_CONDITIONS),
+            ("eval_on", (self.eval_on,), EVAL_ON),
         ):
             for v in values:
                 vocab.check_choice(kind, v, valid)
@@ -80,10 +92,12 @@ def wilson(k: int, n: int) -> list[float]:
 def run_config(lc: LadderConfig, task: str, policy: str, condition: str):
     """The resolved ``RunConfig`` of one cell (the quick preset with the ladder's budget)."""
     from s2a2_jax.config import preset
+    from s2a2_jax.config_groups import ModelOverrides
 
     s = dict(POLICY_SETTINGS[policy])
     if lc.steps is not None:
         s["steps"] = lc.steps
+    s["model"] = ModelOverrides(**s.pop("model", {}))
     return preset(
         "quick",
         task=task,
@@ -186,17 +200,60 @@ def policy_cell(lc: LadderConfig, task: str, policy: str, condition: str) -> dic
         run.stage_collect(cfg)
         run.stage_train(cfg)
         t_train = time.perf_counter() - t0
-        summary = run.stage_eval(cfg)
-        n = cfg.eval_episodes
-        k = int(round(summary["success_rate_mean"] * n))
+        if lc.eval_on == "demos":
+            k, n, eval_s = _eval_on_demos(lc, cfg)
+        else:
+            summary = run.stage_eval(cfg)
+            n = cfg.eval_episodes
+            k = int(round(summary["success_rate_mean"] * n))
+            eval_s = summary["eval_seconds"]
         return _cell(
             task, RUNGS[condition], policy, condition, k, n, train_steps=cfg.steps,
             batch_size=cfg.batch_size, lr_scale=cfg.lr_scale, episodes=cfg.episodes,
-            image_size=cfg.image_size, train_seconds=t_train,
-            eval_seconds=summary["eval_seconds"],
+            image_size=cfg.image_size, train_seconds=t_train, eval_seconds=eval_s,
+            eval_on=lc.eval_on,
         )  # fmt: skip
 
-    return _cached(lc, workspace.run_dir(cfg).name, make)
+    suffix = "_on_demos" if lc.eval_on == "demos" else ""
+    return _cached(lc, workspace.run_dir(cfg).name + suffix, make)
+
+
+def _demo_reset_keys(cfg, n: int, train_only: bool = True):
+    """Reset keys of the first ``n`` stored demonstrations (the training ones when
+    ``train_only``: those the run's ``split.json`` did not hold out)."""
+    import jax
+
+    from s2a2_jax import data, workspace
+
+    ds = data.Dataset(workspace.dataset_root(cfg))
+    positions = list(range(len(ds)))
+    split = workspace.run_dir(cfg) / "split.json"
+    if train_only and split.is_file():
+        positions = json.loads(split.read_text())["train_positions"]
+    positions = positions[:n]
+    root = jax.random.key(cfg.seed)
+    keys = [jax.random.fold_in(root, ds.episodes[i]["index"]) for i in positions]
+    return jax.numpy.stack(keys), positions
+
+
+def _eval_on_demos(lc: LadderConfig, cfg) -> tuple[int, int, float]:
+    """The trained policy through ``evaluate`` from the reset keys of its own training
+    demonstrations: ``(successes, episodes, seconds)``."""
+    import jax
+
+    from policies import base as pbase
+    from s2a2_jax import evaluate as ev
+    from s2a2_jax import run, workspace
+
+    trained = workspace.load_trained(cfg)
+    keys, _ = _demo_reset_keys(cfg, cfg.eval_episodes)
+    t0 = time.perf_counter()
+    res = ev.evaluate(
+        run.eval_pipeline(cfg), trained.policy_config, pbase.split(trained.model(0)),
+        jax.random.key(20_000 + cfg.seed), n_episodes=len(keys), n_steps=cfg.episode_steps,
+        reset_keys=keys,
+    )  # fmt: skip
+    return int(res.success.sum()), len(keys), time.perf_counter() - t0
 
 
 def table(cells: list[dict]) -> str:
@@ -245,6 +302,11 @@ def main(argv=None) -> dict:
     p.add_argument("--conditions", nargs="+", default=list(d.conditions))
     for f in ("episodes", "eval_episodes", "episode_steps", "image_size", "replay_episodes"):
         p.add_argument(f"--{f.replace('_', '-')}", type=int, default=getattr(d, f))
+    p.add_argument(
+        "--eval-on", choices=EVAL_ON, default=d.eval_on,
+        help="new: fresh scenes (the rung's figure); demos: the training demonstrations' own "
+        "starts (proves the closed loop without asking for generalization)",
+    )  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps (default: per policy)")
     p.add_argument("--data-dir", default=d.data_dir)
     p.add_argument("--out-dir", default=d.out_dir)

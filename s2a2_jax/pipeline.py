@@ -15,7 +15,7 @@ never import each other (``envs`` and ``audio``). Per control step (30 Hz):
 The observation dict has the policy contract's keys: ``rgb`` uint8 (2, H, W, 3), ``spatial_map``
 float32 (H, W, n_arrays), ``spectrogram`` float32 (H, W), ``state`` float32 (9,); and three small
 vectors for the diagnostic conditions (``oracle*``, not in the paper; :func:`privileged_obs`):
-``objects`` float32 (10,), ``truth`` float32 (4,) and ``heard`` float32 (2 + N_BANDS,).
+``objects`` float32 (10,), ``truth`` float32 (6,) and ``heard`` float32 (2 + N_BANDS,).
 
 Everything is pure and jittable; ``jax.vmap`` ``reset`` over keys and ``step`` over states, or
 use :meth:`Pipeline.step_batch` for a batch reset together (one audio ``lax.cond`` for the whole
@@ -334,7 +334,7 @@ MAX_OBJECTS = 2
 OBJECT_DIMS = 5
 #: Frequency bands of the ``heard`` vector's spectrogram energies.
 N_BANDS = 4
-if vocab.VECTOR_DIMS != {"objects": OBJECT_DIMS * MAX_OBJECTS, "truth": 4, "heard": 2 + N_BANDS}:
+if vocab.VECTOR_DIMS != {"objects": OBJECT_DIMS * MAX_OBJECTS, "truth": 6, "heard": 2 + N_BANDS}:
     raise ImportError(f"vocab.VECTOR_DIMS {vocab.VECTOR_DIMS} disagrees with privileged_obs")
 
 
@@ -357,9 +357,12 @@ def privileged_obs(info: dict, features: dict) -> dict:
       90 degrees, and the expert turns the gripper to it before grasping, so without it the
       wrist's target is unknowable); a one-object task pads zeros. The boxes are fixed per
       task, so their positions would be a constant input: left out.
-    * ``truth`` (4,): the acoustic facts from the simulator: one-hot of which object sounds
-      (``info["target_object"]``) and one-hot of the sound id (A, B; it names the box in
-      identification and li).
+    * ``truth`` (6,): the acoustic facts from the simulator: one-hot of which object sounds
+      (``info["target_object"]``), one-hot of the sound id (A, B; it names the box in
+      identification and li), and the sounding source's x, y (m, room frame): the true
+      counterpart of ``heard``'s peak. Given only as a one-hot beside both centres, the
+      policy must learn to select the object's position; with 100 demonstrations ACT reached
+      3/20 that way against 10/20 from ``heard``'s position.
     * ``heard`` (2 + N_BANDS,): the front-end's own live estimate of the same facts, from the
       features the pipeline computed (never from the simulator): the spatial map's peak
       (``peak_xy``, m, room frame) and the spectrogram's :func:`band_energies`.
@@ -380,6 +383,7 @@ def privileged_obs(info: dict, features: dict) -> dict:
         [
             jax.nn.one_hot(info["target_object"], 2, dtype=jnp.float32),
             jax.nn.one_hot(info["sound_id"], 2, dtype=jnp.float32),
+            jnp.asarray(info["source_pos"], jnp.float32)[:2],
         ]
     )
     heard = jnp.concatenate(

@@ -47,7 +47,7 @@ DIAGNOSTIC_CONDITIONS: tuple[str, ...] = ("oracle", "oracle_blind", "oracle_hear
 #: policies): object centres (2 objects x 3, m), the simulator's acoustic facts (one-hot of the
 #: sounding object, one-hot of the sound), the front-end's estimate (spatial-map peak x, y in m
 #: + 4 spectrogram band energies).
-VECTOR_DIMS: dict[str, int] = {"objects": 10, "truth": 4, "heard": 6}
+VECTOR_DIMS: dict[str, int] = {"objects": 10, "truth": 6, "heard": 6}
 #: Every input condition a policy accepts: the paper's, then the diagnostic ones.
 ALL_CONDITIONS: tuple[str, ...] = get_args(Condition)
 if ALL_CONDITIONS != CONDITIONS + DIAGNOSTIC_CONDITIONS:

@@ -189,7 +189,7 @@ def test_policies_do_not_import_torch():
 def test_diagnostic_conditions_are_vector_only(name):
     """The oracle* conditions (not in the paper) feed the state and small vectors, no image."""
     assert base.DIAGNOSTIC_CONDITIONS == ("oracle", "oracle_blind", "oracle_heard")
-    widths = {"oracle": 9 + 10 + 4, "oracle_blind": 9 + 10, "oracle_heard": 9 + 10 + 6}
+    widths = {"oracle": 9 + 10 + 6, "oracle_blind": 9 + 10, "oracle_heard": 9 + 10 + 6}
     for cond, width in widths.items():
         cfg = policies.config(name, "ci", cond)
         assert cfg.vector_keys == cfg.obs_keys and cfg.obs_keys[0] == "state"

@@ -81,6 +81,7 @@ def test_privileged_vectors_carry_the_heading():
         "object_quat": np.stack([quat_z(p) for p in psi]).astype(np.float32),
         "target_object": 1,
         "sound_id": 0,
+        "source_pos": np.array([4.9, 4.95, 0.8], np.float32),
     }
     spec = np.ones((16, 8), np.float32)
     feats = {"peak_xy": np.array([5.2, 4.8], np.float32), "spectrogram": spec}
@@ -92,6 +93,6 @@ def test_privileged_vectors_carry_the_heading():
     info["object_quat"] = np.stack([quat_z(p + np.pi / 2) for p in psi]).astype(np.float32)
     turned = jax.device_get(privileged_obs(info, feats))["objects"].reshape(2, 5)
     np.testing.assert_allclose(turned[:, 3:], obj[:, 3:], atol=1e-5)
-    np.testing.assert_array_equal(out["truth"], [0, 1, 1, 0])
+    np.testing.assert_allclose(out["truth"], [0, 1, 1, 0, 4.9, 4.95], atol=1e-6)
     np.testing.assert_allclose(out["heard"][:2], [5.2, 4.8], atol=1e-6)
     np.testing.assert_allclose(out["heard"][2:], np.full(N_BANDS, 1 / N_BANDS), atol=1e-5)

@@ -1,0 +1,175 @@
+"""Tells a closed-loop bug from too little training: a trained run against its own demonstrations.
+
+For stored demonstrations of the run's dataset (training ones by default) it measures, through
+the same pipeline and execution rule as ``evaluate``:
+
+1. **Observation match**: the environment reset from the demonstration's own key and driven by
+   its stored actions must reproduce the stored observations the policy trained on (max
+   absolute difference per key). A mismatch is a collection/evaluation timing or units bug.
+2. **Open-loop error**: the execution rule (temporal ensembling or the action queue) fed the
+   stored observations, against the stored actions (mean absolute error per action dimension),
+   next to the error of copying the current state as the action. A policy worse than the copy
+   has not learned the task's motion.
+3. **Closed loop from the demonstration's start**: the policy acting alone from the same
+   reset: success, the step it ended, and the largest joint deviation from the demonstration
+   in its first 50 steps. Failing here with a small open-loop error points at the closed loop
+   (or at a wait the observation cannot time), not at generalization.
+
+Usage::
+
+    python -m s2a2_jax.diagnose runs/localization_act_oracle_s0 --episodes 0 1
+
+prints a table and writes ``diagnose.json`` in the run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+#: Steps over which the closed loop's early deviation from the demonstration is measured.
+EARLY_STEPS = 50
+
+
+def _executor(cfg):
+    """Jitted ``(wrapper state, obs {k: (1, ...)}, key) -> (state, action (1, 9) world units)``
+    and the wrapper's init, for the trained run ``cfg``."""
+    import jax
+    from flax import nnx
+
+    from policies import base as pbase
+    from s2a2_jax import workspace
+    from s2a2_jax.evaluate import policy_obs
+
+    trained = workspace.load_trained(cfg)
+    pcfg = trained.policy_config
+    gd, params, rest = pbase.split(trained.model(0))
+
+    def step(ws, obs, key):
+        model = nnx.merge(gd, params, rest)
+        ws, a = pcfg.exec_step(model, ws, pbase.normalize_obs(pcfg, policy_obs(pcfg, obs)), key)
+        return ws, pbase.unnormalize_actions(pcfg, a)
+
+    init = lambda obs: pcfg.exec_init(pbase.normalize_obs(pcfg, policy_obs(pcfg, obs)))
+    return pcfg, jax.jit(step), jax.jit(init)
+
+
+def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
+    """The three measurements for the stored episode at ``position`` of the run's dataset."""
+    import jax
+    import jax.numpy as jnp
+
+    from s2a2_jax import data, run, workspace
+
+    pcfg, step, init = executor or _executor(cfg)
+    pipe = pipeline or run.eval_pipeline(cfg)
+    ds = data.Dataset(workspace.dataset_root(cfg))
+    ep = ds.episode(position)
+    n = len(ep["action"])
+    reset_key = jax.random.fold_in(jax.random.key(cfg.seed), ds.episodes[position]["index"])
+    reset, pstep = jax.jit(pipe.reset), jax.jit(pipe.step)
+    keys = [k for k in pcfg.obs_keys if k in ep]
+    batch1 = lambda o: {k: jnp.asarray(o[k])[None] for k in pcfg.obs_keys}
+
+    # 1 + 2: the demonstration's actions drive the env; the policy sees the stored observations.
+    ps = reset(reset_key)
+    stored = lambda t: {k: ep[k][t] for k in pcfg.obs_keys}
+    ws = init(batch1(stored(0)))
+    obs_diff = dict.fromkeys(keys, 0.0)
+    open_loop = np.zeros_like(ep["action"])
+    for t in range(n):
+        for k in keys:
+            live = np.asarray(ps.obs[k], np.float32)
+            obs_diff[k] = max(obs_diff[k], float(np.abs(live - ep[k][t]).max()))
+        ws, a = step(ws, batch1(stored(t)), jax.random.key(t))
+        open_loop[t] = np.asarray(a[0])
+        ps, _ = pstep(ps, jnp.asarray(ep["action"][t]))
+    open_err = np.abs(open_loop - ep["action"]).mean(0)
+    copy_err = np.abs(ep["state"] - ep["action"]).mean(0)
+
+    # 3: the policy alone from the same start.
+    ps = reset(reset_key)
+    ws = init(batch1(ps.obs))
+    early_dev, t_end = 0.0, cfg.episode_steps
+    for t in range(cfg.episode_steps):
+        if t < min(EARLY_STEPS, n):
+            dev = np.abs(np.asarray(ps.obs["state"][:7]) - ep["state"][t][:7]).max()
+            early_dev = max(early_dev, float(dev))
+        ws, a = step(ws, batch1(ps.obs), jax.random.key(10_000 + t))
+        ps, _ = pstep(ps, a[0])
+        if bool(ps.env.done):
+            t_end = t + 1
+            break
+    return {
+        "position": int(position),
+        "length": int(n),
+        "obs_max_abs_diff": obs_diff,
+        "open_loop_mae": open_err.round(5).tolist(),
+        "copy_state_mae": copy_err.round(5).tolist(),
+        "closed_loop_success": bool(ps.env.metrics["success"]),
+        "closed_loop_steps": int(t_end),
+        "closed_loop_early_max_joint_dev_rad": round(early_dev, 4),
+    }
+
+
+def diagnose(out_dir: str | Path, positions=None, train_only: bool = True) -> dict:
+    """Every requested stored episode of the run in ``out_dir``; writes ``diagnose.json``.
+
+    Args:
+        out_dir: the run folder (``run_config.json`` and checkpoints).
+        positions: dataset positions (default: the first two training demonstrations).
+        train_only: with ``positions`` None, take them from the run's training split.
+    """
+    from s2a2_jax import run, workspace
+
+    out = Path(out_dir)
+    cfg = workspace.load_run_config(out)
+    if positions is None:
+        split = out / "split.json"
+        pool = json.loads(split.read_text())["train_positions"] if split.is_file() else [0, 1]
+        positions = pool[:2] if train_only else [0, 1]
+    ex, pipe = _executor(cfg), run.eval_pipeline(cfg)
+    rows = [diagnose_episode(cfg, int(p), ex, pipe) for p in positions]
+    report = {"run": str(out), "episodes": rows}
+    (out / "diagnose.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def format_report(report: dict) -> str:
+    lines = []
+    for r in report["episodes"]:
+        obs = ", ".join(f"{k} {v:.2g}" for k, v in r["obs_max_abs_diff"].items())
+        ol, cp = np.asarray(r["open_loop_mae"]), np.asarray(r["copy_state_mae"])
+        lines += [
+            f"episode at position {r['position']} ({r['length']} steps)",
+            f"  replayed observations vs stored (max |diff|): {obs}",
+            f"  open-loop |action error| joints {ol[:7].mean():.4f} rad (copying the state: "
+            f"{cp[:7].mean():.4f}), fingers {ol[7:].mean() * 1000:.2f} mm",
+            f"  closed loop from its start: {'success' if r['closed_loop_success'] else 'FAIL'}"
+            f" after {r['closed_loop_steps']} steps; largest joint deviation from the "
+            f"demonstration in the first {EARLY_STEPS} steps "
+            f"{r['closed_loop_early_max_joint_dev_rad']:.3f} rad",
+        ]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("run_dir", help="the run folder (holds run_config.json and checkpoints)")
+    p.add_argument(
+        "--episodes", type=int, nargs="+", default=None,
+        help="dataset positions (default: the first two training demonstrations)",
+    )  # fmt: skip
+    a = p.parse_args(argv)
+    if not (Path(a.run_dir) / "run_config.json").is_file():
+        p.error(f"{a.run_dir!r} holds no run_config.json (not a trained run folder)")
+    report = diagnose(a.run_dir, a.episodes)
+    print(format_report(report))
+    return report
+
+
+if __name__ == "__main__":
+    main()
