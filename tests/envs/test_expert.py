@@ -175,8 +175,9 @@ def _check_episode(env, o, i, keys, task, n_steps):
 
 
 #: Longest stretch of control steps the expert may stand still (joints and fingers move less
-#: than :data:`STILL_TOL` per step): below the quick preset's 20-step ACT chunk.
-MAX_STILL_STEPS = 16
+#: than :data:`STILL_TOL` per step): below the quick preset's 20-step ACT chunk (the old
+#: expert: 32; measured now 15 for localization, 17 for identification).
+MAX_STILL_STEPS = 19
 STILL_TOL = 5e-4
 
 
