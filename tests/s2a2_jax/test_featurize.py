@@ -46,6 +46,7 @@ class _MovingSource:
             "source_active": jnp.array(True),
             "sound_id": jax.random.randint(key, (), 0, 2),
             "object_pos": jnp.zeros((1, 3)),
+            "object_quat": jnp.array([[1.0, 0.0, 0.0, 0.0]]),
             "target_object": jnp.zeros((), jnp.int32),
         }
         return _State(info, {"state": jnp.zeros(9)}, jnp.zeros((), jnp.int32))
