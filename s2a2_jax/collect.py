@@ -148,7 +148,7 @@ def collect(
             needed = n_episodes - len(meta["episodes"])
             n_play = batch if collector.batched else min(batch, needed, max_attempts - first)
             idx = jnp.arange(first, first + n_play)
-            keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(idx)
+            keys = jax.vmap(lambda i: episode_reset_key(key, i))(idx)
             written: dict[int, tuple[Any, dict]] = {}
             for j, ep in collector.play(keys, episode_steps):
                 if not ep["success"]:
@@ -191,6 +191,12 @@ def collect(
     meta["complete"] = True
     atomic_json(root / META_FILE, meta)
     return root
+
+
+def episode_reset_key(key, index):
+    """The reset key of collection attempt ``index`` (a stored episode's ``index``) from the
+    collection's key (``jax.random.key(seed)``): replaying a demonstration starts from it."""
+    return jax.random.fold_in(key, index)
 
 
 def _write(root: Path, index: int, steps: dict) -> tuple[Path, dict]:

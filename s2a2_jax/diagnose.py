@@ -63,13 +63,14 @@ def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
     import jax.numpy as jnp
 
     from s2a2_jax import data, run, workspace
+    from s2a2_jax.collect import episode_reset_key
 
     pcfg, step, init = executor or _executor(cfg)
     pipe = pipeline or run.eval_pipeline(cfg)
     ds = data.Dataset(workspace.dataset_root(cfg))
     ep = ds.episode(position)
     n = len(ep["action"])
-    reset_key = jax.random.fold_in(jax.random.key(cfg.seed), ds.episodes[position]["index"])
+    reset_key = episode_reset_key(jax.random.key(cfg.seed), ds.episodes[position]["index"])
     reset, pstep = jax.jit(pipe.reset), jax.jit(pipe.step)
     keys = [k for k in pcfg.obs_keys if k in ep]
     batch1 = lambda o: {k: jnp.asarray(o[k])[None] for k in pcfg.obs_keys}

@@ -156,8 +156,7 @@ def scripted_cells(lc: LadderConfig, task: str) -> list[dict]:
         acts = jnp.asarray(
             np.stack([np.concatenate([a, np.repeat(a[-1:], steps - len(a), 0)]) for a in acts])
         )
-        root = jax.random.key(cfg.seed)
-        keys = jnp.stack([jax.random.fold_in(root, ds.episodes[i]["index"]) for i in range(n)])
+        keys, _ = _demo_reset_keys(cfg, n, train_only=False)
         t0 = time.perf_counter()
         res = ev.evaluate(
             pipe, None, (None, None, None), jax.random.key(0), n_episodes=n, n_steps=steps,
@@ -224,6 +223,7 @@ def _demo_reset_keys(cfg, n: int, train_only: bool = True):
     import jax
 
     from s2a2_jax import data, workspace
+    from s2a2_jax.collect import episode_reset_key
 
     ds = data.Dataset(workspace.dataset_root(cfg))
     positions = list(range(len(ds)))
@@ -232,7 +232,7 @@ def _demo_reset_keys(cfg, n: int, train_only: bool = True):
         positions = json.loads(split.read_text())["train_positions"]
     positions = positions[:n]
     root = jax.random.key(cfg.seed)
-    keys = [jax.random.fold_in(root, ds.episodes[i]["index"]) for i in positions]
+    keys = [episode_reset_key(root, ds.episodes[i]["index"]) for i in positions]
     return jax.numpy.stack(keys), positions
 
 
