@@ -30,7 +30,8 @@ EPISODES="${EPISODES:-100}" STEPS="${STEPS:-4000}" SIZE="${SIZE:-64}"
 BUDGET=(--preset quick --episodes "$EPISODES" --collect-batch "$EPISODES" --episode-steps 400
         --image-size "$SIZE" --steps "$STEPS" --batch-size 32 --lr-scale 3 --lr-schedule cosine
         --n-seeds 3 --eval-episodes 100 --video-episodes 0 --log-every 250
-        --checkpoint-every "$STEPS" --data-dir /tmp/s2a2_data --out-dir /tmp/s2a2_runs)
+        --checkpoint-every "$(( STEPS / 4 > 250 ? STEPS / 4 : 250 ))"
+        --data-dir /tmp/s2a2_data --out-dir /tmp/s2a2_runs)
 case "$part" in
   localization) grid=(--table.tasks localization --table.conditions s2a2 baseline) ;;
   identification) grid=(--table.tasks identification --table.conditions s2a2 wo_spat wo_spec baseline) ;;
@@ -42,4 +43,10 @@ esac
 timeout "$secs" python3 train.py --stage table "${BUDGET[@]}" --table.policies act "${grid[@]}" \
   --table.results-dir "$out/table" 2>&1 | grep -v -i "warp\|it/s\|s/it" | tail -80 \
   | tee "$out/table/log_$part.txt"
+# Each run's small records (config, metrics, evaluation, loss curve) beside the cells.
+for run in /tmp/s2a2_runs/*/; do
+  [[ -d "$run" ]] || continue
+  mkdir -p "$out/table/runs/$(basename "$run")"
+  cp "$run"/*.json "$run"/*.jsonl "$run"/*.png "$out/table/runs/$(basename "$run")/" 2>/dev/null
+done
 ls "$out/table/cells" 2>/dev/null

@@ -60,6 +60,7 @@ def collect(
     progress: bool = True,
     max_attempts: int | None = None,
     segment_steps: int | None = None,
+    action_noise: expert.ActionNoise | None = None,
 ) -> Path:
     """Collects ``n_episodes`` successful expert demonstrations of ``task`` into ``out_dir``.
 
@@ -93,6 +94,9 @@ def collect(
             batches).
         segment_steps: control steps per compiled segment (default: about 32, dividing
             ``episode_steps`` evenly).
+        action_noise: perturb the executed arm commands (``envs.expert.ActionNoise``; the
+            stored actions stay the expert's clean commands); recorded in ``dataset.json`` as
+            ``action_noise`` so a replay adds it again (:func:`executed_actions`). Default off.
 
     Returns:
         The dataset folder.
@@ -113,7 +117,8 @@ def collect(
         key = jax.random.key(check_seed(key, "key"))
     seed = check_seed(0 if seed is None else seed)
     root = Path(out_dir)
-    meta = _open_or_create(root, task, image_size, seed, audio_rate_hz)
+    noise = action_noise or expert.ActionNoise()
+    meta = _open_or_create(root, task, image_size, seed, audio_rate_hz, noise)
     _drop_unrecorded(root, meta)
     if len(meta["episodes"]) < n_episodes and (meta.get("complete") or "stats_digest" in meta):
         # Extending a finished dataset: mark it incomplete on disk first, so a run killed
@@ -123,9 +128,13 @@ def collect(
         atomic_json(root / META_FILE, meta)
     max_attempts = max_attempts or 4 * n_episodes + 2 * batch
     seg = segment_steps or default_segment_steps(episode_steps)
-    cache_key = (task, tuple(sorted((env_overrides or {}).items())), image_size, audio_rate_hz, seg)
+    overrides = tuple(sorted((env_overrides or {}).items()))
+    # The noise's size is an input of the compiled collector, its knot period part of it.
+    cache_key = (task, overrides, image_size, audio_rate_hz, seg, int(noise.period_steps))
     if cache_key not in _COLLECT_CACHE:
-        _COLLECT_CACHE[cache_key] = _Collector(task, env_overrides, image_size, audio_rate_hz, seg)
+        _COLLECT_CACHE[cache_key] = _Collector(
+            task, env_overrides, image_size, audio_rate_hz, seg, noise.period_steps
+        )
     collector = _COLLECT_CACHE[cache_key]
     # What the features are computed with travels with the dataset (and on to the policy).
     pipe = collector.pipeline
@@ -150,7 +159,7 @@ def collect(
             idx = jnp.arange(first, first + n_play)
             keys = jax.vmap(lambda i: episode_reset_key(key, i))(idx)
             written: dict[int, tuple[Any, dict]] = {}
-            for j, ep in collector.play(keys, episode_steps):
+            for j, ep in collector.play(keys, episode_steps, noise.joint_rad):
                 if not ep["success"]:
                     meta["n_failed"] += 1
                     continue
@@ -199,6 +208,30 @@ def episode_reset_key(key, index):
     return jax.random.fold_in(key, index)
 
 
+def noise_key(reset_key):
+    """The key of an episode's action noise (``envs.expert.action_noise``) from its reset
+    key (the expert's own choices use ``fold_in(env_key, 1)``)."""
+    return jax.random.fold_in(Pipeline.env_key(reset_key), 2)
+
+
+def dataset_noise(meta: dict) -> expert.ActionNoise:
+    """The action noise a dataset was collected with (none for a record without one)."""
+    return expert.ActionNoise.from_record(meta.get("action_noise"))
+
+
+def executed_actions(meta: dict, reset_key, actions) -> jax.Array:
+    """The commands the arm executed in a stored episode: its stored (clean) ``actions`` (T, 9)
+    plus the collection's action noise (:func:`dataset_noise`), replayed from the episode's
+    reset key (:func:`episode_reset_key`). Equal to ``actions`` for a dataset without noise."""
+    actions = jnp.asarray(actions, jnp.float32)
+    noise = dataset_noise(meta)
+    if noise.joint_rad == 0.0:
+        return actions
+    k = noise_key(reset_key)
+    offset = lambda t: expert.action_noise(k, t, noise.joint_rad, noise.period_steps)
+    return actions + jax.vmap(offset)(jnp.arange(actions.shape[0]))
+
+
 def _write(root: Path, index: int, steps: dict) -> tuple[Path, dict]:
     """Writes one episode folder; returns it and the digests of its files (for its record)."""
     path = write_episode(root, index, steps)
@@ -239,7 +272,9 @@ def default_segment_steps(episode_steps: int, target: int = 32) -> int:
     return -(-episode_steps // n_seg)
 
 
-def _open_or_create(root: Path, task: str, image_size: int, seed: int, audio_rate_hz: int) -> dict:
+def _open_or_create(
+    root: Path, task: str, image_size: int, seed: int, audio_rate_hz: int, noise
+) -> dict:
     """The record of the dataset in ``root`` to continue, or a new one (``root`` is created)."""
     meta_path = root / META_FILE
     if meta_path.is_file():
@@ -252,9 +287,18 @@ def _open_or_create(root: Path, task: str, image_size: int, seed: int, audio_rat
             seed=seed,
             audio_rate_hz=audio_rate_hz,
         )
+        if dataset_noise(meta) != noise:
+            raise DatasetError(
+                f"{meta_path}: existing dataset was collected with action noise "
+                f"{dataset_noise(meta).record()}, this collection asks {noise.record()}; use "
+                "another --data-dir or delete the folder"
+            )
         return meta
     root.mkdir(parents=True, exist_ok=True)
-    return new_meta(task, image_size, audio_rate_hz, seed)
+    meta = new_meta(task, image_size, audio_rate_hz, seed)
+    if noise.joint_rad > 0:
+        meta["action_noise"] = noise.record()
+    return meta
 
 
 #: Compiled collectors by (task, overrides, size, audio rate, segment), reused across calls.
@@ -264,13 +308,22 @@ _COLLECT_CACHE: dict = {}
 class _Collector:
     """The expert playing through the pipeline, compiled once per shape.
 
-    ``play(keys, episode_steps)`` yields ``(j, episode)`` for each key as its episode ends (in
-    any order when batched): ``episode["success"]`` and, for a success, ``length``, ``steps``
-    (the ``STEP_FIELDS`` arrays, truncated to the episode), ``sound_id`` and
+    ``play(keys, episode_steps, noise_rad)`` yields ``(j, episode)`` for each key as its episode
+    ends (in any order when batched): ``episode["success"]`` and, for a success, ``length``,
+    ``steps`` (the ``STEP_FIELDS`` arrays, truncated to the episode), ``sound_id`` and
     ``source_pos_start``.
     """
 
-    def __init__(self, task, env_overrides, image_size, audio_rate_hz, segment_steps, batched=None):
+    def __init__(
+        self,
+        task,
+        env_overrides,
+        image_size,
+        audio_rate_hz,
+        segment_steps,
+        noise_period_steps=10,
+        batched=None,
+    ):
         # On the CPU, vmapped MJX runs far slower than one environment per call (measured in
         # benchmarks/env_throughput.py), so episodes are played one at a time there, one jitted
         # control step per call: a scanned segment (physics substeps unrolled, see
@@ -285,15 +338,17 @@ class _Collector:
         )
         pipe = Pipeline(env, obs_config=obs_config)
         ex = expert.make_expert(env)
+        period = int(noise_period_steps)
         self.pipeline = pipe
         self.segment_steps = int(segment_steps) if self.batched else 1
 
-        def init(k):
+        def init(k, joint_rad):
             # The expert is seeded as ``envs.expert.rollout`` seeds it, so the episode is the one
             # ``expert.rollout(env, pipe.env_key(k))`` would play (physics runs once, in the
             # pipeline).
             ps = pipe.reset(k)
-            return ps, ex.init(ps.env, jax.random.fold_in(pipe.env_key(k), 1))
+            es = ex.init(ps.env, jax.random.fold_in(pipe.env_key(k), 1))
+            return ps, es, (noise_key(k), jnp.asarray(joint_rad, jnp.float32))
 
         def record(ps, action):
             o = ps.obs
@@ -316,24 +371,28 @@ class _Collector:
                 "done": ps.env.done > 0,
             }
 
-        def act(es, env_state):
+        def act(es, env_state, nk):
+            """The expert's clean command (stored) and the command executed (with noise)."""
             es_new, action = ex.act(es, env_state)
             live = env_state.done <= 0
-            return jax.tree.map(lambda a, b: jnp.where(live, a, b), es_new, es), action
+            es_new = jax.tree.map(lambda a, b: jnp.where(live, a, b), es_new, es)
+            k, joint_rad = nk
+            offset = expert.action_noise(k, env_state.info["step"], joint_rad, period)
+            return es_new, action, action + offset
 
         def body(carry, _):  # one environment
-            ps, es = carry
-            es_new, action = act(es, ps.env)
+            ps, es, nk = carry
+            es_new, action, executed = act(es, ps.env, nk)
             rec = record(ps, action)
-            ps, _ = pipe.step(ps, action)
-            return (ps, es_new), rec
+            ps, _ = pipe.step(ps, executed)
+            return (ps, es_new, nk), rec
 
         def body_batch(carry, _):  # a batch in lock step, time-major records
-            ps, es = carry
-            es_new, action = jax.vmap(act)(es, ps.env)
+            ps, es, nk = carry
+            es_new, action, executed = jax.vmap(act)(es, ps.env, nk)
             rec = jax.vmap(record)(ps, action)
-            ps, _ = pipe.step_batch(ps, action)
-            return (ps, es_new), rec
+            ps, _ = pipe.step_batch(ps, executed)
+            return (ps, es_new, nk), rec
 
         def segment(carry):  # one environment, one control step (a length-1 time axis)
             carry, rec = body(carry, None)
@@ -348,22 +407,22 @@ class _Collector:
             return carry, rec, (env_state.done > 0, env_state.metrics["success"] > 0)
 
         if self.batched:
-            self._init = jax.jit(jax.vmap(init))
+            self._init = jax.jit(jax.vmap(init, in_axes=(0, None)))
             self._segment = jax.jit(segment_batch, donate_argnums=0)
         else:
             self._init = jax.jit(init)
             self._segment = jax.jit(segment)
 
-    def play(self, keys, episode_steps: int):
+    def play(self, keys, episode_steps: int, noise_rad: float = 0.0):
         if self.batched:
-            yield from self._play(keys, episode_steps, single=False)
+            yield from self._play(keys, episode_steps, noise_rad, single=False)
             return
         for j in range(keys.shape[0]):
-            for _, ep in self._play(keys[j], episode_steps, single=True):
+            for _, ep in self._play(keys[j], episode_steps, noise_rad, single=True):
                 yield j, ep
 
-    def _play(self, keys, episode_steps: int, single: bool):
-        carry = self._init(keys)
+    def _play(self, keys, episode_steps: int, noise_rad: float, single: bool):
+        carry = self._init(keys, np.float32(noise_rad))
         n = 1 if single else int(keys.shape[0])
         chunks: list[dict] = []
         pending = set(range(n))

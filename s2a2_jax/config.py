@@ -248,6 +248,12 @@ class RunConfig:
     """MJX line-search iterations (Playground's recipe: 8)."""
     collect_batch: Annotated[int | None, _flag("collect_batch", "INT")] = None
     """Environments simulated in parallel during collection."""
+    action_noise: Annotated[float, tyro.conf.arg(metavar="RAD")] = 0.0
+    """Collection, not in the paper: standard deviation (rad) of a smooth random offset added to
+    each executed arm joint command while the expert demonstrates (DART-style noise injection,
+    ``envs.expert.ActionNoise``). The stored actions stay the expert's clean commands, so the
+    demonstrations hold corrective labels around its path. 0 (default): off; the dataset folder
+    is named after a non-zero value."""
     data_dir: str = "data"
     """Where datasets live (one sub-folder per task and resolution)."""
     out_dir: str = "runs"
@@ -332,6 +338,8 @@ class RunConfig:
             raise ValueError(
                 f"--image-size must be in [16, {MAX_IMAGE_SIZE}] px, got {self.image_size}"
             )
+        if not (math.isfinite(self.action_noise) and 0.0 <= self.action_noise <= 0.2):
+            raise ValueError(f"--action-noise must be in [0, 0.2] rad, got {self.action_noise}")
         if self.lr_scale is not None and not (math.isfinite(self.lr_scale) and self.lr_scale > 0):
             raise ValueError(f"--lr-scale must be a finite number > 0, got {self.lr_scale}")
         if self.seed is not None and not 0 <= self.seed < 2**32:
@@ -416,7 +424,8 @@ class RunConfig:
         if self.run_name:
             return self.run_name
         r = self if self.resolved else self.resolve()
-        return f"{r.task}_{r.policy}_{r.condition}_s{r.seed}"
+        noise = f"_noise{round(r.action_noise * 1000)}mrad" if r.action_noise > 0 else ""
+        return f"{r.task}_{r.policy}_{r.condition}_s{r.seed}{noise}"
 
     # ---- saved configs ---------------------------------------------------------------------
 

@@ -63,7 +63,7 @@ def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
     import jax.numpy as jnp
 
     from s2a2_jax import data, run, workspace
-    from s2a2_jax.collect import episode_reset_key
+    from s2a2_jax.collect import episode_reset_key, executed_actions
 
     pcfg, step, init = executor or _executor(cfg)
     pipe = pipeline or run.eval_pipeline(cfg)
@@ -71,11 +71,13 @@ def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
     ep = ds.episode(position)
     n = len(ep["action"])
     reset_key = episode_reset_key(jax.random.key(cfg.seed), ds.episodes[position]["index"])
+    executed = np.asarray(executed_actions(ds.meta, reset_key, ep["action"]))
     reset, pstep = jax.jit(pipe.reset), jax.jit(pipe.step)
     keys = [k for k in pcfg.obs_keys if k in ep]
     batch1 = lambda o: {k: jnp.asarray(o[k])[None] for k in pcfg.obs_keys}
 
-    # 1 + 2: the demonstration's actions drive the env; the policy sees the stored observations.
+    # 1 + 2: the demonstration's executed commands drive the env; the policy sees the stored
+    # observations.
     ps = reset(reset_key)
     stored = lambda t: {k: ep[k][t] for k in pcfg.obs_keys}
     ws = init(batch1(stored(0)))
@@ -87,7 +89,7 @@ def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
             obs_diff[k] = max(obs_diff[k], float(np.abs(live - ep[k][t]).max()))
         ws, a = step(ws, batch1(stored(t)), jax.random.key(t))
         open_loop[t] = np.asarray(a[0])
-        ps, _ = pstep(ps, jnp.asarray(ep["action"][t]))
+        ps, _ = pstep(ps, jnp.asarray(executed[t]))
     open_err = np.abs(open_loop - ep["action"]).mean(0)
     copy_err = np.abs(ep["state"] - ep["action"]).mean(0)
 

@@ -68,6 +68,8 @@ class LadderConfig:
     rung's figure) or ``demos`` (the reset keys of the training demonstrations: no
     generalization asked, so a small run proves the closed loop itself: normalization, chunk
     execution, ensembling, gripper units, success detection)."""
+    action_noise: float = 0.0
+    """Collect the demonstrations with this action noise (rad, ``RunConfig.action_noise``)."""
     data_dir: str = "data/ladder"
     out_dir: str = "runs/ladder"
     seed: int = 0
@@ -113,6 +115,7 @@ def run_config(lc: LadderConfig, task: str, policy: str, condition: str):
         data_dir=lc.data_dir,
         out_dir=lc.out_dir,
         seed=lc.seed,
+        action_noise=lc.action_noise,
         **s,
     ).resolve()
 
@@ -144,6 +147,7 @@ def scripted_cells(lc: LadderConfig, task: str) -> list[dict]:
     from envs import scene
     from s2a2_jax import data, run, workspace
     from s2a2_jax import evaluate as ev
+    from s2a2_jax.collect import executed_actions
 
     cfg = run_config(lc, task, "act", "oracle")
     run.stage_collect(cfg)
@@ -152,11 +156,13 @@ def scripted_cells(lc: LadderConfig, task: str) -> list[dict]:
     def replay():
         ds = data.Dataset(workspace.dataset_root(cfg))
         n, steps = min(lc.replay_episodes, len(ds)), lc.episode_steps
-        acts = [ds.episode(i)["action"] for i in range(n)]
+        keys, _ = _demo_reset_keys(cfg, n, train_only=False)
+        # The commands the arm executed (the stored ones plus any collection noise).
+        acts = [np.asarray(executed_actions(ds.meta, keys[i], ds.episode(i)["action"]))
+                for i in range(n)]  # fmt: skip
         acts = jnp.asarray(
             np.stack([np.concatenate([a, np.repeat(a[-1:], steps - len(a), 0)]) for a in acts])
         )
-        keys, _ = _demo_reset_keys(cfg, n, train_only=False)
         t0 = time.perf_counter()
         res = ev.evaluate(
             pipe, None, (None, None, None), jax.random.key(0), n_episodes=n, n_steps=steps,
@@ -177,7 +183,8 @@ def scripted_cells(lc: LadderConfig, task: str) -> list[dict]:
         )  # fmt: skip
         return _cell(task, "baseline", "do_nothing", "hold home", int(res.success.sum()), n)
 
-    rep = _cached(lc, f"{task}_replay", replay)
+    noise = f"_noise{round(lc.action_noise * 1000)}mrad" if lc.action_noise > 0 else ""
+    rep = _cached(lc, f"{task}_replay{noise}", replay)
     cells = [rep, _cached(lc, f"{task}_do_nothing", do_nothing)]
     import envs
 
@@ -308,6 +315,11 @@ def main(argv=None) -> dict:
         "starts (proves the closed loop without asking for generalization)",
     )  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps (default: per policy)")
+    p.add_argument(
+        "--action-noise", type=float, default=d.action_noise, metavar="RAD",
+        help="collect with DART-style noise on the executed arm commands (std in rad; the "
+        "stored actions stay the expert's clean commands)",
+    )  # fmt: skip
     p.add_argument("--data-dir", default=d.data_dir)
     p.add_argument("--out-dir", default=d.out_dir)
     p.add_argument("--seed", type=int, default=d.seed)

@@ -116,6 +116,7 @@ def stage_collect(cfg: RunConfig) -> Path:
     """Collects (or completes) the task's dataset; returns its folder."""
     import json
 
+    from envs import expert
     from s2a2_jax import collect
 
     root = workspace.dataset_root(cfg)
@@ -149,6 +150,7 @@ def stage_collect(cfg: RunConfig) -> Path:
         batch=cfg.collect_batch,
         audio_rate_hz=cfg.audio_rate_hz,
         env_overrides=cfg.env_overrides,
+        action_noise=expert.ActionNoise(cfg.action_noise),
     )
     meta = json.loads(meta_path.read_text())
     dt = time.perf_counter() - t0

@@ -110,9 +110,7 @@ def dataset_root(cfg: RunConfig) -> Path:
     """The run's dataset folder: ``s2a2_jax.data.dataset_dir``, with a suffix naming a hash of
     the audio settings when they are not the defaults and one naming the audio update rate
     when it is not 10 Hz (such a dataset holds other features, ``s2a2_jax.featurize``)."""
-    from s2a2_jax import data
-
-    root = data.dataset_dir(cfg.data_dir, cfg.task, cfg.image_size)
+    root = default_dataset_root(cfg)
     suffix = ""
     if cfg.audio != default_audio():
         blob = json.dumps(dataclasses.asdict(cfg.audio), sort_keys=True).encode()
@@ -128,10 +126,15 @@ DEFAULT_AUDIO_RATE_HZ = 10
 
 def default_dataset_root(cfg: RunConfig) -> Path:
     """The folder of the dataset collected with the default audio settings and rate: the
-    source a dataset of other audio settings is re-featurized from."""
+    source a dataset of other audio settings is re-featurized from (named after the action
+    noise of its collection, ``RunConfig.action_noise``, when there is one)."""
     from s2a2_jax import data
 
-    return data.dataset_dir(cfg.data_dir, cfg.task, cfg.image_size)
+    root = data.dataset_dir(cfg.data_dir, cfg.task, cfg.image_size)
+    if cfg.action_noise > 0:
+        # Demonstrations collected with action noise are other episodes.
+        root = root.with_name(f"{root.name}_noise{round(cfg.action_noise * 1000)}mrad")
+    return root
 
 
 def make_pipeline(cfg: RunConfig):

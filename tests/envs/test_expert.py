@@ -37,6 +37,35 @@ def test_config_validation(explo):
         expert.rollout(env, jax.random.key(0), n_steps=0)
 
 
+def test_action_noise_is_smooth_knots_on_the_arm_only():
+    key = jax.random.key(3)
+    noise = jax.jit(expert.action_noise, static_argnums=3)
+    period, scale = 10, 0.01
+    offsets = np.stack([np.asarray(noise(key, t, scale, period)) for t in range(31)])
+    # The fingers are never perturbed.
+    assert np.all(offsets[:, 7:] == 0)
+    # At the knots: the scaled standard normal drawn from the knot's key.
+    for i in range(4):
+        want = scale * np.asarray(jax.random.normal(jax.random.fold_in(key, i), (7,)))
+        np.testing.assert_allclose(offsets[i * period, :7], want, rtol=1e-5, atol=1e-9)
+    # Between them: linear (second differences vanish inside a period, not across a knot).
+    second = offsets[2:] - 2 * offsets[1:-1] + offsets[:-2]
+    inside = [t for t in range(29) if (t + 1) % period != 0]
+    np.testing.assert_allclose(second[inside], 0, atol=1e-8)
+    assert np.abs(second[period - 1]).max() > 1e-5
+    # A pure function of (key, step); another episode's key gives other offsets; 0 is off.
+    np.testing.assert_array_equal(np.asarray(noise(key, 17, scale, period)), offsets[17])
+    assert np.abs(np.asarray(noise(jax.random.key(4), 17, scale, period)) - offsets[17]).max() > 0
+    assert np.all(np.asarray(noise(key, 17, 0.0, period)) == 0)
+    with pytest.raises(ValueError, match="joint_rad"):
+        expert.ActionNoise(joint_rad=0.5)
+    with pytest.raises(ValueError, match="period_steps"):
+        expert.ActionNoise(joint_rad=0.01, period_steps=0)
+    rec = expert.ActionNoise(0.01, 7).record()
+    assert expert.ActionNoise.from_record(rec) == expert.ActionNoise(0.01, 7)
+    assert expert.ActionNoise.from_record(None).joint_rad == 0.0
+
+
 def test_first_object_is_a_listeners_choice(explo):
     """Exploratory: the first object tried does not depend on which one sounds."""
     env, ex = explo

@@ -85,6 +85,55 @@ def test_stored_actions_replay_to_stored_states(collected):
 
 
 @pytest.mark.slow
+def test_action_noise_recorded_clean_labels_and_replayed(collected, tmp_path):
+    """Collected with action noise: the record names it, the stored actions are the expert's
+    clean commands, and the executed commands (stored + the noise regenerated from the
+    episode's key) replay to the stored states, which the clean actions alone do not."""
+    from envs import expert, tasks
+    from s2a2_jax.data import DatasetError
+    from s2a2_jax.pipeline import Pipeline
+
+    clean_root, _ = collected
+    root = tmp_path / "noisy"
+    noise = expert.ActionNoise(joint_rad=0.01)
+    kw = dict(image_size=SIZE, episode_steps=STEPS, batch=1, progress=False,
+              env_overrides=PHYSICS)  # fmt: skip
+    collect.collect("localization", 1, 7, root, action_noise=noise, **kw)
+    meta = json.loads((root / "dataset.json").read_text())
+    assert meta["action_noise"] == noise.record()
+    ds, clean = data.Dataset(root), data.Dataset(clean_root)
+    ep, steps = ds.episodes[0], ds.episode(0)
+    key = collect.episode_reset_key(jax.random.key(7), ep["index"])
+    executed = collect.executed_actions(ds.meta, key, steps["action"])
+    env = envs.make("localization", **PHYSICS)
+    s0 = jax.jit(env.reset)(Pipeline.env_key(key))
+
+    def replay(actions):
+        _, traj = tasks.rollout_one(env, s0, jnp.asarray(actions))
+        states = np.concatenate([np.asarray(s0.obs["state"])[None], traj["obs_state"]])[:-1]
+        return np.abs(states - steps["state"]).max()
+
+    # Float rounding between the pipeline's control step and this flat physics loop grows to
+    # about 1e-3 rad in the contacts of the grasp (1e-7 elsewhere); the noise is 1e-2.
+    exec_err, clean_err = replay(executed), replay(steps["action"])
+    assert exec_err < 2e-3 and clean_err > 5e-3 and clean_err > 5 * exec_err
+    # The labels are the expert's clean commands: before the hand meets the object they equal
+    # those of the same scene collected without noise (up to 1e-5: the resting objects' contacts
+    # share the solver with the arm; the noise is 1e-2).
+    same = [i for i, e in enumerate(clean.episodes) if e["index"] == ep["index"]]
+    if same:
+        np.testing.assert_allclose(
+            steps["action"][:30], clean.episode(same[0])["action"][:30], atol=1e-4
+        )
+    np.testing.assert_array_equal(
+        np.asarray(collect.executed_actions(clean.meta, key, steps["action"])), steps["action"]
+    )
+    # Continuing this dataset without the noise is refused, naming it.
+    with pytest.raises(DatasetError, match="action noise"):
+        collect.collect("localization", 2, 7, root, **kw)
+
+
+@pytest.mark.slow
 def test_stored_spatial_map_peak_on_the_source(collected):
     """The front-end's peak picking on the *stored* (quantized, reloaded) map finds the stored
     source position within 5 cm wherever the source sounds from a spot on the map.
