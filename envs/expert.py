@@ -524,7 +524,13 @@ def action_noise(
     i, f = step // p, (step % p).astype(jnp.float32) / p
     knot = lambda j: jax.random.normal(jax.random.fold_in(key, j), (7,), jnp.float32)
     arm = jnp.asarray(joint_rad, jnp.float32) * ((1.0 - f) * knot(i) + f * knot(i + 1))
+    # On a grid of 2^-16 rad (1.5e-5): the float rounding of two differently compiled programs
+    # (collection and a replay) then gives the same offsets, bit for bit.
+    arm = jnp.round(arm * _NOISE_GRID) / _NOISE_GRID
     return jnp.concatenate([arm, jnp.zeros((2,), jnp.float32)])
+
+
+_NOISE_GRID = float(2**16)
 
 
 def make_expert(env, config: ExpertConfig | None = None, **overrides) -> Expert:

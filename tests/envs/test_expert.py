@@ -47,11 +47,13 @@ def test_action_noise_is_smooth_knots_on_the_arm_only():
     # At the knots: the scaled standard normal drawn from the knot's key.
     for i in range(4):
         want = scale * np.asarray(jax.random.normal(jax.random.fold_in(key, i), (7,)))
-        np.testing.assert_allclose(offsets[i * period, :7], want, rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(offsets[i * period, :7], want, atol=2**-16)
+    # On the 2^-16 rad grid (bit-exact across programs).
+    np.testing.assert_array_equal(offsets * 2**16, np.round(offsets * 2**16))
     # Between them: linear (second differences vanish inside a period, not across a knot).
     second = offsets[2:] - 2 * offsets[1:-1] + offsets[:-2]
     inside = [t for t in range(29) if (t + 1) % period != 0]
-    np.testing.assert_allclose(second[inside], 0, atol=1e-8)
+    np.testing.assert_allclose(second[inside], 0, atol=2**-14)
     assert np.abs(second[period - 1]).max() > 1e-5
     # A pure function of (key, step); another episode's key gives other offsets; 0 is off.
     np.testing.assert_array_equal(np.asarray(noise(key, 17, scale, period)), offsets[17])
