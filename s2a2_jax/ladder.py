@@ -40,9 +40,13 @@ EVAL_ON = ("new", "demos")
 #: Training settings per policy for the vector-only conditions on a CPU: a cosine schedule
 #: (fits more precisely at the end of a short run than ACT's constant rate) and, for ACT, no
 #: dropout (on 23 numbers of input it only blurs the fit).
+#: ACT executes with temporal ensembling k = 0.1, not the paper's 0.01 (heavier weight on the
+#: older predictions of each step): on the 100-demonstration localization oracle policy it
+#: measured 29/40 fresh scenes against 22/40 (two sets of 20; k = 0.05: 12/20, 0.3: 6/20,
+#: no ensembling: 1/20; docs/learning.md).
 POLICY_SETTINGS = {
     "act": dict(policy_preset="quick", steps=10_000, batch_size=32, lr_scale=5.0,
-                lr_schedule="cosine", model={"dropout": 0.0}),
+                lr_schedule="cosine", model={"dropout": 0.0, "temporal_ensemble_coeff": 0.1}),
     "diffusion": dict(policy_preset="quick", steps=10_000, batch_size=32, lr_scale=1.0,
                       lr_schedule="cosine"),
 }  # fmt: skip
