@@ -388,6 +388,7 @@ def stage_eval(cfg: RunConfig) -> dict:
         "condition": cfg.condition,
         "image_size": cfg.image_size,
         "checkpoint_step": int(trained.checkpoint.step),
+        "execution": workspace.execution(trained.policy_config),
         "episodes_per_seed": cfg.eval_episodes,
         "success_rate_per_seed": rates.tolist(),
         "ci95_per_seed": [list(r.ci95) for r in results],

@@ -209,4 +209,30 @@ def load_trained(cfg: RunConfig) -> TrainedRun:
     pcfg = config_from_dict(ckpt.config)
     if pcfg.norm_stats is None and getattr(ckpt, "norm_stats", None) is not None:
         pcfg = pcfg.with_norm_stats(ckpt.norm_stats)
-    return TrainedRun(cfg, ckpt, pcfg)
+    return TrainedRun(cfg, ckpt, with_execution(cfg, pcfg))
+
+
+#: Policy config fields that only decide how a trained policy is executed (not its weights).
+EXECUTION_FIELDS = ("temporal_ensemble_coeff", "n_action_steps")
+
+
+def execution(pcfg) -> dict[str, Any]:
+    """The execution rule of a policy config (the :data:`EXECUTION_FIELDS` it has)."""
+    return {f: getattr(pcfg, f) for f in EXECUTION_FIELDS if hasattr(pcfg, f)}
+
+
+def with_execution(cfg: RunConfig, pcfg):
+    """``pcfg`` (a checkpoint's policy config) executed as the run config ``cfg`` asks: its
+    :data:`EXECUTION_FIELDS` (``--model.temporal-ensemble-coeff``, ``--model.n-action-steps``)
+    replace the checkpoint's, so a trained policy is evaluated under another execution rule
+    without retraining (a note names both)."""
+    want = execution(cfg.policy_config())
+    have = execution(pcfg)
+    changes = {k: v for k, v in want.items() if k in have and have[k] != v}
+    if not changes:
+        return pcfg
+    console().print(
+        f"[yellow]execution[/]: {changes} (the checkpoint was trained with "
+        f"{ {k: have[k] for k in changes} })"
+    )
+    return dataclasses.replace(pcfg, **changes)

@@ -47,6 +47,20 @@ def test_ci_preset_end_to_end(tmp_path):
     assert ev["image_size"] == 32 and ev["episodes_per_seed"] == 1 and ev["checkpoint_step"] == 6
     with pytest.raises(SystemExit):
         train.main(args + ["--image-size", "64"])
+    # An execution rule asked at evaluation replaces the checkpoint's, without retraining.
+    import dataclasses
+
+    from s2a2_jax import workspace
+
+    saved = workspace.load_run_config(run)
+    trained_k = saved.policy_config().temporal_ensemble_coeff
+    assert ev["execution"] == {"temporal_ensemble_coeff": trained_k, "n_action_steps": 1}
+    assert workspace.load_trained(saved).policy_config.temporal_ensemble_coeff == trained_k
+    other = dataclasses.replace(
+        saved, model=dataclasses.replace(saved.model, temporal_ensemble_coeff=trained_k * 10)
+    )
+    pcfg = workspace.load_trained(other).policy_config
+    assert pcfg.temporal_ensemble_coeff == trained_k * 10 and pcfg.norm_stats is not None
 
 
 def _err(capsys) -> str:
