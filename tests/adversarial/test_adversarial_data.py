@@ -180,7 +180,7 @@ class _Scripted:
             audio_config=frontend.AudioConfig.preset("sim"), geometry=arrays.sim_layout()
         )
 
-    def play(self, keys, episode_steps):
+    def play(self, keys, episode_steps, noise_rad=0.0):
         import jax
 
         for j in range(keys.shape[0]):
