@@ -61,7 +61,8 @@ class LadderConfig:
     conditions: tuple[str, ...] = vocab.DIAGNOSTIC_CONDITIONS
     episodes: int = 200
     """Demonstrations per task (li: twice as many). Localization's oracle measured 11/20 fresh
-    scenes with 100, 16/20 with 200 (k = 0.01), 18/20 with 200 at the ladder's k = 0.1."""
+    scenes with 100, 16/20 with 200 (k = 0.01), 18/20 with 200 at the ladder's k = 0.1 (and 19/20
+    on a second set of scenes)."""
     eval_episodes: int = 20
     episode_steps: int = 400
     image_size: int = 32
