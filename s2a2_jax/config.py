@@ -424,8 +424,9 @@ class RunConfig:
         if self.run_name:
             return self.run_name
         r = self if self.resolved else self.resolve()
-        noise = f"_noise{round(r.action_noise * 1000)}mrad" if r.action_noise > 0 else ""
-        return f"{r.task}_{r.policy}_{r.condition}_s{r.seed}{noise}"
+        from envs.action_noise import suffix
+
+        return f"{r.task}_{r.policy}_{r.condition}_s{r.seed}{suffix(r.action_noise)}"
 
     # ---- saved configs ---------------------------------------------------------------------
 

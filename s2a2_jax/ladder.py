@@ -189,8 +189,9 @@ def scripted_cells(lc: LadderConfig, task: str) -> list[dict]:
         )  # fmt: skip
         return _cell(task, "baseline", "do_nothing", "hold home", int(res.success.sum()), n)
 
-    noise = f"_noise{round(lc.action_noise * 1000)}mrad" if lc.action_noise > 0 else ""
-    rep = _cached(lc, f"{task}_replay{noise}", replay)
+    from envs.action_noise import suffix
+
+    rep = _cached(lc, f"{task}_replay{suffix(lc.action_noise)}", replay)
     cells = [rep, _cached(lc, f"{task}_do_nothing", do_nothing)]
     import envs
 

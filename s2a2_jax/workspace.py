@@ -131,10 +131,10 @@ def default_dataset_root(cfg: RunConfig) -> Path:
     from s2a2_jax import data
 
     root = data.dataset_dir(cfg.data_dir, cfg.task, cfg.image_size)
-    if cfg.action_noise > 0:
-        # Demonstrations collected with action noise are other episodes.
-        root = root.with_name(f"{root.name}_noise{round(cfg.action_noise * 1000)}mrad")
-    return root
+    from envs.action_noise import suffix
+
+    # Demonstrations collected with action noise are other episodes.
+    return root.with_name(root.name + suffix(cfg.action_noise))
 
 
 def make_pipeline(cfg: RunConfig):
