@@ -9,6 +9,10 @@
 # episodes per seed). Each finished cell's JSON lands in OUTDIR/table/cells/ at once and a later
 # call skips it: copy OUTDIR/table back into ./results_in/ (or pass RESULTS_IN) before the next
 # call on a fresh machine and the campaign continues. SECONDS bounds the call (default 540).
+# Datasets and runs live in ./data/repro and ./runs/repro (ignored by git, so a warm machine keeps
+# them between calls) and every run resumes from its newest checkpoint: a cell longer than one call
+# continues in the next call on the same machine. ACT executes with temporal ensembling k = 0.1
+# (the learning ladder's measured best; the paper's ACT uses ACT's default 0.01).
 # On the offline GPU machine, with the wheels carried (see benchmarks/README.md), run from the
 # repository root.
 set -uo pipefail
@@ -26,12 +30,13 @@ nvidia-smi --query-gpu=name,memory.total --format=csv 2>/dev/null
 mkdir -p "$out/table"
 cp -r "${RESULTS_IN:-results_in}/." "$out/table/" 2>/dev/null
 # The budget (override with EPISODES=..., STEPS=..., SIZE=...; record what you ran).
-EPISODES="${EPISODES:-100}" STEPS="${STEPS:-4000}" SIZE="${SIZE:-64}"
+EPISODES="${EPISODES:-100}" STEPS="${STEPS:-5000}" SIZE="${SIZE:-64}"
 BUDGET=(--preset quick --episodes "$EPISODES" --collect-batch "$EPISODES" --episode-steps 400
         --image-size "$SIZE" --steps "$STEPS" --batch-size 32 --lr-scale 3 --lr-schedule cosine
         --n-seeds 3 --eval-episodes 100 --video-episodes 0 --log-every 250
         --checkpoint-every "$(( STEPS / 4 > 250 ? STEPS / 4 : 250 ))"
-        --data-dir /tmp/s2a2_data --out-dir /tmp/s2a2_runs)
+        --model.temporal-ensemble-coeff "${ENSEMBLE:-0.1}" --resume
+        --data-dir data/repro --out-dir runs/repro)
 case "$part" in
   localization) grid=(--table.tasks localization --table.conditions s2a2 baseline) ;;
   identification) grid=(--table.tasks identification --table.conditions s2a2 wo_spat wo_spec baseline) ;;
@@ -44,7 +49,7 @@ timeout "$secs" python3 train.py --stage table "${BUDGET[@]}" --table.policies a
   --table.results-dir "$out/table" 2>&1 | grep -v -i "warp\|it/s\|s/it" | tail -80 \
   | tee "$out/table/log_$part.txt"
 # Each run's small records (config, metrics, evaluation, loss curve) beside the cells.
-for run in /tmp/s2a2_runs/*/; do
+for run in runs/repro/*/; do
   [[ -d "$run" ]] || continue
   mkdir -p "$out/table/runs/$(basename "$run")"
   cp "$run"/*.json "$run"/*.jsonl "$run"/*.png "$out/table/runs/$(basename "$run")/" 2>/dev/null

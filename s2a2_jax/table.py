@@ -124,6 +124,8 @@ def budget_of(cfg) -> dict:
         "episode_steps",
         "steps",
         "batch_size",
+        "lr_scale",
+        "lr_schedule",
         "image_size",
         "n_seeds",
         "eval_episodes",
@@ -174,6 +176,7 @@ def cell_record(task: str, policy: str, condition: str, cfg, eval_summary: dict)
         "condition": condition,
         "budget": budget_of(cfg),
         "checkpoint_step": eval_summary.get("checkpoint_step"),
+        "execution": eval_summary.get("execution"),
         "episodes_per_seed": n,
         "success_rate_per_seed": rates,
         "ci95_per_seed": eval_summary.get("ci95_per_seed"),
@@ -314,6 +317,9 @@ def table_markdown(cells: Sequence[dict]) -> str:
     )
     for b in sorted(budgets):
         lines.append(f"Budget: `{b}`")
+    execs = {json.dumps(c["execution"], sort_keys=True) for c in cells if c.get("execution")}
+    for e in sorted(execs):
+        lines.append(f"Execution: `{e}`")
     devices = sorted({c.get("device", "?") for c in cells})
     commits = sorted({c.get("commit", "?") for c in cells})
     lines.append(f"Device: {', '.join(devices)}; commit: {', '.join(commits)}")

@@ -33,6 +33,7 @@ def _fake_run(calls):
             "episodes_per_seed": cfg.eval_episodes,
             "ci95_per_seed": [[0, 1], [0, 1]],
             "checkpoint_step": cfg.steps,
+            "execution": {"temporal_ensemble_coeff": 0.1, "n_action_steps": 1},
         }
 
     return run_cell
@@ -57,6 +58,8 @@ def test_grid_runs_each_cell_once_and_resumes(tmp_path):
     assert lo < 0.8 < hi
     assert rec["paper_percent"] == [73.0, 5.6]
     assert rec["budget"]["steps"] == 4 and rec["budget"]["n_seeds"] == 2
+    assert rec["execution"] == {"temporal_ensemble_coeff": 0.1, "n_action_steps": 1}
+    assert '"temporal_ensemble_coeff": 0.1' in (tmp_path / "table.md").read_text()
     # A second call (a killed campaign continued) runs only the missing cell.
     (tmp_path / "cells" / "localization_vqbet_s2a2.json").unlink()
     calls.clear()
@@ -113,6 +116,8 @@ def test_table_stage_on_the_ci_preset(tmp_path):
         "2",
         "--eval-episodes",
         "1",
+        "--model.temporal-ensemble-coeff",
+        "0.1",
         "--data-dir",
         str(tmp_path / "data"),
         "--out-dir",
@@ -127,6 +132,8 @@ def test_table_stage_on_the_ci_preset(tmp_path):
         assert len(c["success_rate_per_seed"]) == 2 and c["trials"] == 2
         assert c["budget"]["steps"] == 4 and c["budget"]["episodes"] == 2
         assert c["budget"]["image_size"] == 32 and 0.0 <= c["success_rate_mean"] <= 1.0
+        # The execution rule the cell was evaluated with (the flag, not the preset's 0.01).
+        assert c["execution"]["temporal_ensemble_coeff"] == 0.1
         assert (tmp_path / "runs" / table.cell_name(c["task"], "act", c["condition"])).is_dir()
     assert "| S2A2 | ACT |" in (res / "table.md").read_text()
     assert (res / "table.png").is_file() and (res / "table.csv").is_file()
