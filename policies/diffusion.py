@@ -494,7 +494,7 @@ class DiffusionPolicy(nnx.Module):
         b, t = state.shape[:2]
         feats = [state]
         for k in cfg.obs_keys:
-            if k == "state":
+            if k in cfg.vector_keys:  # already in ``state`` (the condition's other vectors)
                 continue
             x = as_images(k, obs[k])  # (B, T, V, H, W, C)
             v = x.shape[2]

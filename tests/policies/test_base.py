@@ -201,10 +201,12 @@ def test_diagnostic_conditions_are_vector_only(name):
         assert base.state_vector(cfg, batch["obs"]).shape == (2, cfg.n_obs_steps, width)
 
 
-def test_oracle_policy_reads_the_privileged_vector():
-    """ACT under ``oracle`` trains on the concatenated vector: changing only the ``truth``
-    vector changes the predicted chunk (a model that dropped it would not)."""
-    cfg = policies.config("act", "ci", "oracle")
+@pytest.mark.parametrize("name", ["act", "diffusion", "vqbet"])
+def test_oracle_policy_reads_the_privileged_vector(name):
+    """Each vector-capable policy under ``oracle`` trains on the concatenated vector: changing
+    only the ``truth`` vector changes the predicted chunk (a model that dropped it would not,
+    and one that sent it to an image encoder would fail)."""
+    cfg = policies.config(name, "ci", "oracle")
     model = cfg.create(jax.random.key(0))
     batch = cfg.fake_batch(2, jax.random.key(1))
     loss, _ = model.loss(batch, jax.random.key(2))
