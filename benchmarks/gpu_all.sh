@@ -10,10 +10,8 @@ set -uo pipefail
 out="${1:-${OUT:-benchmarks/results}}"
 part="${2:-all}"
 mkdir -p "$out"
-# The machine's own flax and optax match its jax; the wheels of this machine's versions do not.
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-    --target /tmp/site $(ls .whl/*.whl | grep -v -e "/flax-" -e "/optax-") && export PYTHONPATH=/tmp/site:$PWD
-export PYTHONUNBUFFERED=1 S2A2_BENCH_DIR="$out"
+source benchmarks/device_env.sh
+export S2A2_BENCH_DIR="$out"
 nvidia-smi --query-gpu=name,memory.total --format=csv
 run() { local t=$1; shift; echo "== $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i "warp" | tail -40; }
 if [[ $part == open || $part == all ]]; then

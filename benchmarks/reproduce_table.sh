@@ -19,12 +19,7 @@ set -uo pipefail
 out="${1:-${OUT:-results/repro}}"
 part="${2:-localization}"
 secs="${3:-540}"
-if [[ -d .whl ]]; then
-  # The machine's own flax and optax match its jax; the wheels of this machine's versions do not.
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-    --target /tmp/site $(ls .whl/*.whl | grep -v -e "/flax-" -e "/optax-") && export PYTHONPATH=/tmp/site:$PWD
-fi
-export PYTHONUNBUFFERED=1 S2A2_COMPILATION_CACHE="${S2A2_COMPILATION_CACHE:-/tmp/s2a2_jax_cache}"
+source benchmarks/device_env.sh
 export S2A2_COMMIT="${S2A2_COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo unknown)}"
 nvidia-smi --query-gpu=name,memory.total --format=csv 2>/dev/null
 mkdir -p "$out/table"

@@ -14,6 +14,11 @@ the same pipeline and execution rule as ``evaluate``:
    reset: success, the step it ended, and the largest joint deviation from the demonstration
    in its first 50 steps. Failing here with a small open-loop error points at the closed loop
    (or at a wait the observation cannot time), not at generalization.
+4. **Where it falls off**: for the demonstration and for the closed loop, the target object's
+   milestones (the step it is first lifted :data:`LIFT_M` off the table, its highest point, and
+   its distance from the target box at the end), the step the closed loop first deviates more
+   than :data:`DIVERGE_RAD` from the demonstration, and how the closed loop ended. A grasp that
+   never lifts, a carry that stops short and a release over the wrong box read differently.
 
 Usage::
 
@@ -32,6 +37,36 @@ import numpy as np
 
 #: Steps over which the closed loop's early deviation from the demonstration is measured.
 EARLY_STEPS = 50
+#: The target object counts as lifted this far (m) above its resting height.
+LIFT_M = 0.03
+#: A joint deviation (rad) from the demonstration that counts as the closed loop diverging.
+DIVERGE_RAD = 0.1
+
+
+class _Milestones:
+    """The target object's lift step, highest point and final distance from the target box,
+    from the environment states of one episode."""
+
+    def __init__(self, env_state):
+        info = env_state.info
+        self.target = int(info["target_object"])
+        self.box_xy = np.asarray(info["box_pos"])[int(info["target_box"]), :2]
+        self.z0 = float(np.asarray(info["object_pos"])[self.target, 2])
+        self.lift_step, self.max_z, self.pos = None, self.z0, None
+
+    def update(self, t: int, env_state) -> None:
+        self.pos = np.asarray(env_state.info["object_pos"])[self.target]
+        self.max_z = max(self.max_z, float(self.pos[2]))
+        if self.lift_step is None and self.pos[2] > self.z0 + LIFT_M:
+            self.lift_step = t
+
+    def record(self) -> dict:
+        d = None if self.pos is None else float(np.linalg.norm(self.pos[:2] - self.box_xy))
+        return {
+            "lift_step": self.lift_step,
+            "max_lift_m": round(self.max_z - self.z0, 4),
+            "final_dist_to_target_box_m": None if d is None else round(d, 4),
+        }
 
 
 def _executor(cfg):
@@ -79,6 +114,7 @@ def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
     # 1 + 2: the demonstration's executed commands drive the env; the policy sees the stored
     # observations.
     ps = reset(reset_key)
+    demo_marks = _Milestones(ps.env)
     stored = lambda t: {k: ep[k][t] for k in pcfg.obs_keys}
     ws = init(batch1(stored(0)))
     obs_diff = dict.fromkeys(keys, 0.0)
@@ -90,19 +126,24 @@ def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
         ws, a = step(ws, batch1(stored(t)), jax.random.key(t))
         open_loop[t] = np.asarray(a[0])
         ps, _ = pstep(ps, jnp.asarray(executed[t]))
+        demo_marks.update(t + 1, ps.env)
     open_err = np.abs(open_loop - ep["action"]).mean(0)
     copy_err = np.abs(ep["state"] - ep["action"]).mean(0)
 
     # 3: the policy alone from the same start.
     ps = reset(reset_key)
     ws = init(batch1(ps.obs))
-    early_dev, t_end = 0.0, cfg.episode_steps
+    marks = _Milestones(ps.env)
+    early_dev, t_end, diverged = 0.0, cfg.episode_steps, None
     for t in range(cfg.episode_steps):
+        dev = float(np.abs(np.asarray(ps.obs["state"][:7]) - ep["state"][min(t, n - 1)][:7]).max())
         if t < min(EARLY_STEPS, n):
-            dev = np.abs(np.asarray(ps.obs["state"][:7]) - ep["state"][t][:7]).max()
-            early_dev = max(early_dev, float(dev))
+            early_dev = max(early_dev, dev)
+        if diverged is None and dev > DIVERGE_RAD:
+            diverged = t
         ws, a = step(ws, batch1(ps.obs), jax.random.key(10_000 + t))
         ps, _ = pstep(ps, a[0])
+        marks.update(t + 1, ps.env)
         if bool(ps.env.done):
             t_end = t + 1
             break
@@ -115,6 +156,12 @@ def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
         "closed_loop_success": bool(ps.env.metrics["success"]),
         "closed_loop_steps": int(t_end),
         "closed_loop_early_max_joint_dev_rad": round(early_dev, 4),
+        "closed_loop_end": next(
+            (k for k in ("success", "failure", "error") if bool(ps.env.metrics[k])), "time limit"
+        ),
+        "closed_loop_diverged_step": diverged,
+        "demo_milestones": demo_marks.record(),
+        "closed_loop_milestones": marks.record(),
     }
 
 
@@ -155,7 +202,16 @@ def format_report(report: dict) -> str:
             f" after {r['closed_loop_steps']} steps; largest joint deviation from the "
             f"demonstration in the first {EARLY_STEPS} steps "
             f"{r['closed_loop_early_max_joint_dev_rad']:.3f} rad",
+            f"  closed loop ended by {r['closed_loop_end']}; first deviation > {DIVERGE_RAD} rad "
+            f"at step {r['closed_loop_diverged_step']}",
         ]
+        for who in ("demo", "closed_loop"):
+            m = r[f"{who}_milestones"]
+            lines.append(
+                f"  {who.replace('_', ' ')}: target lifted at step {m['lift_step']}, highest "
+                f"{100 * m['max_lift_m']:.1f} cm, ends {100 * m['final_dist_to_target_box_m']:.1f}"
+                " cm from the target box"
+            )
     return "\n".join(lines)
 
 

@@ -66,6 +66,9 @@ class LadderConfig:
     eval_episodes: int = 20
     episode_steps: int = 400
     image_size: int = 32
+    collect_batch: int | None = None
+    """Demonstrations collected in parallel (None: the quick preset's 8, sized for a CPU; on a
+    GPU, 100 or more)."""
     steps: int | None = None
     """Training steps (None: :data:`POLICY_SETTINGS`)."""
     replay_episodes: int = 2
@@ -106,6 +109,8 @@ def run_config(lc: LadderConfig, task: str, policy: str, condition: str):
     if lc.steps is not None:
         s["steps"] = lc.steps
     s["model"] = ModelOverrides(**s.pop("model", {}))
+    if lc.collect_batch is not None:
+        s["collect_batch"] = lc.collect_batch
     return preset(
         "quick",
         task=task,
@@ -322,6 +327,10 @@ def main(argv=None) -> dict:
         "starts (proves the closed loop without asking for generalization)",
     )  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps (default: per policy)")
+    p.add_argument(
+        "--collect-batch", type=int, default=None, metavar="N",
+        help="demonstrations collected in parallel (default: the quick preset's 8; on a GPU, 100+)",
+    )  # fmt: skip
     p.add_argument(
         "--action-noise", type=float, default=d.action_noise, metavar="RAD",
         help="collect with DART-style noise on the executed arm commands (std in rad; the "

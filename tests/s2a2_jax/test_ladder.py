@@ -51,6 +51,13 @@ def test_trained_oracle_policy_matches_its_own_demonstrations(tmp_path):
     assert open_err < copy_err / 2, rep
     assert (run_dir / "diagnose.json").is_file()
     assert "closed loop from its start" in diagnose.format_report({"episodes": [rep]})
+    # The stored demonstration succeeded: its target was lifted and ended inside the box.
+    from envs import scene
+
+    demo = rep["demo_milestones"]
+    assert demo["lift_step"] is not None and demo["max_lift_m"] > diagnose.LIFT_M, demo
+    assert demo["final_dist_to_target_box_m"] < scene.BOX_INNER_HALF_M * np.sqrt(2), demo
+    assert rep["closed_loop_end"] in ("success", "failure", "error", "time limit"), rep
 
 
 def _train_position(run_dir) -> int:
