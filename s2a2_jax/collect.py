@@ -130,11 +130,16 @@ def collect(
     seg = segment_steps or default_segment_steps(episode_steps)
     overrides = tuple(sorted((env_overrides or {}).items()))
     # The noise's size is an input of the compiled collector, its knot period part of it.
-    cache_key = (task, overrides, image_size, audio_rate_hz, seg, int(noise.period_steps))
+    # A dataset recorded before the audio pre-roll existed is continued without it.
+    preroll = dataset_preroll(meta)
+    cache_key = (
+        task, overrides, image_size, audio_rate_hz, seg, int(noise.period_steps), preroll
+    )  # fmt: skip
     if cache_key not in _COLLECT_CACHE:
         _COLLECT_CACHE[cache_key] = _Collector(
-            task, env_overrides, image_size, audio_rate_hz, seg, noise.period_steps
-        )
+            task, env_overrides, image_size, audio_rate_hz, seg, noise.period_steps,
+            audio_preroll=preroll,
+        )  # fmt: skip
     collector = _COLLECT_CACHE[cache_key]
     # What the features are computed with travels with the dataset (and on to the policy).
     pipe = collector.pipeline
@@ -272,6 +277,12 @@ def default_segment_steps(episode_steps: int, target: int = 32) -> int:
     return -(-episode_steps // n_seg)
 
 
+def dataset_preroll(meta: dict) -> bool:
+    """Whether the dataset's features were computed with the audio pre-roll
+    (``ObsConfig.audio_preroll``; a record without the key predates it: False)."""
+    return bool(meta.get("audio_preroll", False))
+
+
 def _open_or_create(
     root: Path, task: str, image_size: int, seed: int, audio_rate_hz: int, noise
 ) -> dict:
@@ -296,6 +307,7 @@ def _open_or_create(
         return meta
     root.mkdir(parents=True, exist_ok=True)
     meta = new_meta(task, image_size, audio_rate_hz, seed)
+    meta["audio_preroll"] = True
     if noise.joint_rad > 0:
         meta["action_noise"] = noise.record()
     return meta
@@ -323,6 +335,7 @@ class _Collector:
         segment_steps,
         noise_period_steps=10,
         batched=None,
+        audio_preroll=True,
     ):
         # On the CPU, vmapped MJX runs far slower than one environment per call (measured in
         # benchmarks/env_throughput.py), so episodes are played one at a time there, one jitted
@@ -335,6 +348,7 @@ class _Collector:
             image_size=image_size,
             audio_rate_hz=audio_rate_hz,
             unroll_physics=None if self.batched else False,
+            audio_preroll=audio_preroll,
         )
         pipe = Pipeline(env, obs_config=obs_config)
         ex = expert.make_expert(env)

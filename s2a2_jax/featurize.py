@@ -6,8 +6,9 @@ position and activity (``source_pos.npy``, ``source_active.npy``), the episode's
 point of the looped sound it started at (``sound_id``, ``sound_offset`` in its record), the room
 and the arrays. :class:`Featurizer` renders the audio again through ``audio.room`` and runs the
 front-end at the pipeline's update rate exactly as :class:`~s2a2_jax.pipeline.Pipeline` does
-during collection (update ``u`` at control step ``u * k``, ``k = 30 / audio_rate_hz``, with the
-source where it is at that step; the features held in between), batched over episodes
+during collection (its pre-roll updates before step 0 with the source as reset, then update
+``u`` at control step ``u * k``, ``k = 30 / audio_rate_hz``, with the source where it is at that
+step; the features held in between), batched over episodes
 (``jit(vmap(scan))``, one compiled shape). :func:`featurize` writes the result as a new dataset
 next to the original: cameras, state, actions and the source track are hard-linked (copied where
 links are not possible), the features are new, ``dataset.json`` names the config (``frontend``,
@@ -99,8 +100,12 @@ class Featurizer:
         """
         pipe, rl = self.pipe, self._room_lib
         hop, n = pipe.hop, pipe.sounds.shape[1]
+        # The pipeline's pre-roll first: its updates before step 0 with the scene as reset.
+        pre = pipe.preroll_hops
         pos = source_pos[:: self.k][: self.n_updates]
         act = source_active[:: self.k][: self.n_updates]
+        pos = jnp.concatenate([jnp.repeat(pos[:1], pre, 0), pos])
+        act = jnp.concatenate([jnp.repeat(act[:1], pre, 0), act])
 
         def body(carry, xs):
             stream, fe = carry
@@ -123,9 +128,9 @@ class Featurizer:
             }
             return (stream, fe), out
 
-        us = jnp.arange(self.n_updates, dtype=jnp.int32)
+        us = jnp.arange(-pre, self.n_updates, dtype=jnp.int32)
         _, out = jax.lax.scan(body, (self._stream0, self._fe0), (us, pos, act))
-        return out
+        return jax.tree.map(lambda x: x[pre:], out)
 
     def __call__(self, source_pos, source_active, sound_id, sound_offset) -> dict[str, np.ndarray]:
         """:meth:`episode_updates` of a batch, on the default device.
@@ -333,6 +338,7 @@ def _open_variant(src: dict, dst_root: Path, info: dict, pipeline) -> dict:
     meta = {k: v for k, v in src.items() if k not in ("episodes", "stats_digest")}
     meta.update(
         audio_rate_hz=info["audio_rate_hz"],
+        audio_preroll=bool(pipeline.obs_config.audio_preroll),
         frontend=frontend_record.make(pipeline.audio_config, pipeline.geometry, None, "featurize"),
         featurized=dict(info),
         episodes=[],

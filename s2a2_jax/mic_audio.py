@@ -5,7 +5,8 @@ A dataset stores, per control step, where the source is (``source_pos``) and whe
 signals (2 MB per second of audio). They are a pure function of those and of the episode's key:
 the pipeline renders hop ``j`` (``fs / audio_rate_hz`` samples) with the source where it is at
 control step ``j * 30 / audio_rate_hz``, emitting samples ``offset + j * hop ...`` of its looped
-sound, through the same room and microphones. :func:`render_episode` replays exactly that with
+sound, through the same room and microphones (after its pre-roll hops ``j < 0`` with the source
+as at reset, ``ObsConfig.audio_preroll``). :func:`render_episode` replays exactly that with
 ``audio.room.render_block``, so the result equals the stream the front-end saw during
 collection (the tests check it against the pipeline's own stream).
 """
@@ -88,13 +89,15 @@ def render_episode(
         pipeline.room, pipeline.geometry.mic_pos, hop=hop, window_s=hop / pipeline.room.fs
     )
     blocks = []
-    for j in range(-(-len(pos) // k)):
-        t = j * k
+    # The pipeline's pre-roll hops (source as at reset) only leave their reverberation tails.
+    for j in range(-pipeline.preroll_hops, -(-len(pos) // k)):
+        t = max(j, 0) * k
         idx = (int(offset) + j * hop + np.arange(hop)) % n
         stream, out = room_mod.render_block(
             pipeline.room, stream, pos[t], bool(active[t]), sounds[int(sound_id), idx]
         )
-        blocks.append(np.asarray(out))
+        if j >= 0:
+            blocks.append(np.asarray(out))
     sig = np.concatenate(blocks, axis=1).T
     return np.ascontiguousarray(sig[: round(len(pos) * pipeline.room.fs / CONTROL_HZ)])
 

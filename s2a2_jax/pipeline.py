@@ -57,6 +57,12 @@ class ObsConfig:
         render: render the cameras (False leaves ``rgb`` zero, for audio-only studies / speed).
         sound_seed: seed of the synthesized sounds A and B.
         random_sound_offset: start each episode at a random point of the looped sound.
+        audio_preroll: the sound plays and the front-end runs for one window before the episode
+            starts (the hops before step 0, with the scene as reset), so the first observation
+            sees a full window as a robot whose microphones were already on does. False: the
+            stream starts silent at reset and the first features see one hop of sound in a
+            window of zeros (measured on localization: the map's peak was then on the silent
+            object in 20% of first steps; datasets collected before this setting existed).
         unroll_physics: run the control step's physics substeps as straight-line code instead
             of the environment's substep ``lax.scan``. None: on the CPU only. Measured here
             (2-core CPU, 7 substeps, solver 30/20): inside a ``lax.scan`` over control steps
@@ -70,6 +76,7 @@ class ObsConfig:
     sound_seed: int = 0
     random_sound_offset: bool = True
     unroll_physics: bool | None = None
+    audio_preroll: bool = True
 
     def __post_init__(self):
         if not (isinstance(self.image_size, int) and self.image_size >= 8):
@@ -145,6 +152,9 @@ class Pipeline:
         # The ring buffer holds a whole number of hops >= the window; the front-end reads the
         # last ``window_samples`` of it (exact at rates dividing fs, e.g. 10 Hz: 10 hops).
         n_hops = -(-self.window_samples // self.hop)
+        #: Audio updates before step 0 (:attr:`ObsConfig.audio_preroll`): the window is full at
+        #: the first observation.
+        self.preroll_hops = n_hops - 1 if oc.audio_preroll else 0
         self._stream0 = room_mod.init_stream(
             self.room, geometry.mic_pos, hop=self.hop, window_s=n_hops * self.hop / fs
         )
@@ -214,8 +224,9 @@ class Pipeline:
         return jax.random.split(key)[0]
 
     def reset(self, key: jax.Array) -> PipelineState:
-        """Starts an episode; the first audio update happens at reset (features of the first
-        hop), so the first observation already carries acoustic features."""
+        """Starts an episode; the first audio update happens at reset, after
+        :attr:`preroll_hops` updates of the scene as reset (``ObsConfig.audio_preroll``), so the
+        first observation already carries acoustic features of a full window."""
         k_env, k_off = jax.random.split(key)
         env_state = self.env.reset(k_env)
         n = self.sounds.shape[1]
@@ -224,8 +235,19 @@ class Pipeline:
             if self.obs_config.random_sound_offset
             else jnp.zeros((), jnp.int32)
         )
+
+        def preroll(carry, u):
+            stream, fe = carry
+            stream, fe, _ = self._audio_update(stream, fe, env_state, u, offset)
+            return (stream, fe), None
+
+        carry = (self._stream0, self._fe0)
+        if self.preroll_hops:
+            carry, _ = jax.lax.scan(
+                preroll, carry, jnp.arange(-self.preroll_hops, 0, dtype=jnp.int32)
+            )
         stream, fe_state, feats = self._audio_update(
-            self._stream0, self._fe0, env_state, jnp.zeros((), jnp.int32), offset
+            *carry, env_state, jnp.zeros((), jnp.int32), offset
         )
         return PipelineState(
             env=env_state,

@@ -137,6 +137,16 @@ def default_dataset_root(cfg: RunConfig) -> Path:
     return root.with_name(root.name + suffix(cfg.action_noise))
 
 
+def _dataset_preroll(cfg: RunConfig) -> bool:
+    """The audio pre-roll of the run's dataset when it exists (the policy is evaluated with the
+    features it was trained on), else the current default (on)."""
+    from s2a2_jax.collect import dataset_preroll
+    from s2a2_jax.data.schema import META_FILE, read_meta
+
+    path = dataset_root(cfg) / META_FILE
+    return dataset_preroll(read_meta(path)) if path.is_file() else True
+
+
 def make_pipeline(cfg: RunConfig):
     """The task's environment inside the observation pipeline at the run's resolution, with
     the run's arrays, room and front-end (the pipeline's defaults when they are unchanged)."""
@@ -144,7 +154,11 @@ def make_pipeline(cfg: RunConfig):
     from s2a2_jax.pipeline import ObsConfig, Pipeline
 
     env = envs.make(cfg.task, **cfg.env_overrides)
-    obs = ObsConfig(image_size=cfg.image_size, audio_rate_hz=cfg.audio_rate_hz)
+    obs = ObsConfig(
+        image_size=cfg.image_size,
+        audio_rate_hz=cfg.audio_rate_hz,
+        audio_preroll=_dataset_preroll(cfg),
+    )
     if cfg.audio == default_audio():
         return Pipeline(env, obs_config=obs)
     from audio import arrays

@@ -124,10 +124,13 @@ def test_same_config_reproduces_the_stored_features(source, tmp_path):
         for k in ("spatial_map", "spectrogram"):
             x, y = ea[k], eb[k]
             assert x.shape == y.shape
-            # To quantization: half a level of each frame's range, plus float rounding.
+            # To quantization: one level of each frame's range (a value on a rounding boundary
+            # lands either side), plus float rounding, which the NMF's warm-started iterations
+            # (from the pre-roll on) carry to about 1e-4 of the spectrogram's scale. A schedule
+            # off by one update, or a missing pre-roll, differs by whole frames.
             axes = (1, 2)
             span = x.max(axis=axes, keepdims=True) - x.min(axis=axes, keepdims=True)
-            assert np.all(np.abs(x - y) <= span / 255.0 + 1e-6 * np.abs(x).max()), k
+            assert np.all(np.abs(x - y) <= span / 255.0 + 1e-3 * np.abs(x).max()), k
     meta = json.loads((dst / META_FILE).read_text())
     assert meta["featurized"]["source"] == root.name
     assert meta["featurized"]["config"] == {"n_arrays": 4}

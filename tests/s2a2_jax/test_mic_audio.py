@@ -19,8 +19,12 @@ def test_a_static_source_gives_the_room_simulation(pipe):
     sig = mic_audio.render_episode(pipe, pos, np.ones(t, bool), sid, offset)
     n = round(t * pipe.room.fs / 30)
     assert sig.shape == (n, 32)
-    src = np.asarray(pipe.sounds)[sid, offset : offset + 4 * pipe.hop]
-    ref = np.asarray(room_mod.simulate(pipe.room, pos[0], pipe.geometry.mic_pos, src)).T[:n]
+    # The pipeline's pre-roll hops play before step 0: the sound starts P hops earlier.
+    pre = pipe.preroll_hops * pipe.hop
+    idx = (offset - pre + np.arange(pre + 4 * pipe.hop)) % pipe.sounds.shape[1]
+    src = np.asarray(pipe.sounds)[sid, idx]
+    ref = np.asarray(room_mod.simulate(pipe.room, pos[0], pipe.geometry.mic_pos, src)).T
+    ref = ref[pre : pre + n]
     np.testing.assert_allclose(sig, ref, atol=1e-4 * np.abs(ref).max())
 
 

@@ -51,11 +51,33 @@ def test_audio_updates_every_third_step_and_holds_between(rollout):
 
 
 def test_peak_follows_the_sounding_object(rollout):
-    """Once the 1.0 s window holds sound, the spatial-map peak sits on the sounding object."""
+    """From the first observation on (the audio pre-roll fills the 1.0 s window before step 0),
+    the spatial-map peak sits on the sounding object."""
     _, rec = rollout
-    err = np.linalg.norm(rec["peak_xy"][30:] - rec["source_pos"][30:, :2], axis=-1)
-    assert np.all(rec["source_active"][30:])
+    err = np.linalg.norm(rec["peak_xy"] - rec["source_pos"][:, :2], axis=-1)
+    assert np.all(rec["source_active"])
     assert np.median(err) < 0.02 and err.max() < 0.05, err
+
+
+def test_the_first_window_is_full_after_the_preroll(rollout):
+    """With ``audio_preroll`` the reset's window holds a whole window of sound (a robot whose
+    microphones were already on); without it, one hop of sound after zeros."""
+    from audio import room as room_mod
+
+    pipe, _ = rollout
+    key = jax.random.key(3)
+    window = lambda p: np.asarray(room_mod.read_window(jax.jit(p.reset)(key).stream))[
+        :, -p.window_samples :
+    ]
+    w = window(pipe)
+    assert pipe.preroll_hops == -(-pipe.window_samples // pipe.hop) - 1 > 0
+    tenth = pipe.window_samples // 10
+    assert np.abs(w[:, :tenth]).max() > 1e-3 * np.abs(w).max()
+    cold = pipe.with_obs_config(audio_preroll=False)
+    assert cold.preroll_hops == 0
+    w0 = window(cold)
+    assert np.abs(w0[:, : pipe.window_samples - 2 * pipe.hop]).max() == 0
+    assert np.abs(w0[:, -pipe.hop :]).max() > 0
 
 
 def test_obs_config_validation():
