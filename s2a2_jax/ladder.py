@@ -35,6 +35,8 @@ import numpy as np
 from s2a2_jax import vocab
 
 RUNGS = {"oracle": "1", "oracle_blind": "1b", "oracle_heard": "1b"}
+#: Training steps between a cell's checkpoints.
+CHECKPOINT_EVERY = 2_500
 #: :attr:`LadderConfig.eval_on` choices.
 EVAL_ON = ("new", "demos")
 #: Training settings per policy for the vector-only conditions on a CPU: a cosine schedule
@@ -121,7 +123,9 @@ def run_config(lc: LadderConfig, task: str, policy: str, condition: str):
         image_size=lc.image_size,
         eval_episodes=lc.eval_episodes,
         video_episodes=0,
-        checkpoint_every=10**9,
+        # A killed cell (a GPU call's time limit) continues from its last checkpoint.
+        checkpoint_every=CHECKPOINT_EVERY,
+        resume=True,
         log_every=250,
         data_dir=lc.data_dir,
         out_dir=lc.out_dir,
