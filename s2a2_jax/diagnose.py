@@ -50,7 +50,9 @@ class _Milestones:
     def __init__(self, env_state):
         info = env_state.info
         self.target = int(info["target_object"])
-        self.box_xy = np.asarray(info["box_pos"])[int(info["target_box"]), :2]
+        boxes = np.asarray(info["box_pos"])[:, :2]
+        self.box_xy = boxes[int(info["target_box"])]
+        self.other_xy = np.delete(boxes, int(info["target_box"]), axis=0)
         self.z0 = float(np.asarray(info["object_pos"])[self.target, 2])
         self.lift_step, self.max_z, self.pos = None, self.z0, None
 
@@ -61,11 +63,15 @@ class _Milestones:
             self.lift_step = t
 
     def record(self) -> dict:
-        d = None if self.pos is None else float(np.linalg.norm(self.pos[:2] - self.box_xy))
+        dist = lambda xy: (
+            None if self.pos is None else round(float(np.linalg.norm(self.pos[:2] - xy)), 4)
+        )
         return {
             "lift_step": self.lift_step,
             "max_lift_m": round(self.max_z - self.z0, 4),
-            "final_dist_to_target_box_m": None if d is None else round(d, 4),
+            "final_dist_to_target_box_m": dist(self.box_xy),
+            # The nearest wrong box (None on a one-box task): a carry to the wrong box.
+            "final_dist_to_other_box_m": min((dist(xy) for xy in self.other_xy), default=None),
         }
 
 
@@ -211,6 +217,11 @@ def format_report(report: dict) -> str:
                 f"  {who.replace('_', ' ')}: target lifted at step {m['lift_step']}, highest "
                 f"{100 * m['max_lift_m']:.1f} cm, ends {100 * m['final_dist_to_target_box_m']:.1f}"
                 " cm from the target box"
+                + (
+                    f" ({100 * m['final_dist_to_other_box_m']:.1f} cm from the other)"
+                    if m["final_dist_to_other_box_m"] is not None
+                    else ""
+                )
             )
     return "\n".join(lines)
 

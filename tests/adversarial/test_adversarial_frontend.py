@@ -50,9 +50,10 @@ def test_features_are_finite_for_any_window(features, name):
 def test_dc_offset_does_not_change_the_features(features):
     # Without DC removal the offset moved the map by half its range and the spectrogram by
     # 90% of its range; with it the map agrees to float32 rounding, the spectrogram to the NMF
-    # loop's sensitivity to that rounding (under 1% of its range).
+    # loop's sensitivity to that rounding: under 1% of its range on one CPU, 1.2% on another
+    # (the compiled vector code differs between CPUs), so 3% here.
     plain, dc = features["plain"], features["dc"]
-    for k, rel in (("spatial_map", 1e-3), ("doa", 1e-3), ("spectrogram", 1e-2)):
+    for k, rel in (("spatial_map", 1e-3), ("doa", 1e-3), ("spectrogram", 3e-2)):
         scale = float(np.ptp(plain[k])) or 1.0
         np.testing.assert_allclose(dc[k], plain[k], atol=rel * scale, err_msg=k)
 
