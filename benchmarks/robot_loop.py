@@ -10,7 +10,8 @@ A session folder (``--session``: ``audio.wav`` + ``frames.npz`` with ``rgb`` (T,
 uint8 and ``state`` (T, 9)) is replayed as given; without one, a synthetic session (noise
 recording, random frames) of ``--seconds`` is written first.
 
-Reported: control-loop period (time between loop iterations, mean / p99 / max), the step
+Reported: control-loop period (time between loop iterations, mean / p99 / max; also without
+the first period, which waits for the first plan: ``period_steady``), the step
 latency (``ChunkExecutor.step``), plan latency (one chunk), front-end latency (one window), late
 plans and the audio source's counters. Usage::
 
@@ -132,7 +133,13 @@ def run_loop(pol, session: Path, args) -> dict:
         if time.perf_counter() > t_next + dt:  # hopelessly late: do not try to catch up
             t_next = time.perf_counter()
     ex.close()
-    out = {"period": _stats_ms(period), "step": _stats_ms(step_s)}
+    # The first step has no chunk to execute yet and plans in the loop (the robot holds still
+    # until the first plan lands); ``period_steady`` leaves that one period out.
+    out = {
+        "period": _stats_ms(period),
+        "period_steady": _stats_ms(period[1:]),
+        "step": _stats_ms(step_s),
+    }
     out["executor"] = ex.stats.as_dict()
     out["plan"] = _stats_ms(ex.stats.plan_latency_s)
     if audio_thread is not None:
