@@ -20,9 +20,17 @@ the same pipeline and execution rule as ``evaluate``:
    than :data:`DIVERGE_RAD` from the demonstration, and how the closed loop ended. A grasp that
    never lifts, a carry that stops short and a release over the wrong box read differently.
 
+5. **Does it read an input?** (``--swap KEY I J``): the chunks the model predicts from the
+   stored observations every few steps, once as stored and once with entries ``I`` and ``J``
+   of the vector ``KEY`` exchanged (``truth 2 3``: the sound's one-hot, i.e. the other box),
+   each against the demonstration's next actions. A policy that ignores the fact predicts the
+   same chunk both ways; one that reads it follows the other branch where the demonstrations
+   of the two values part.
+
 Usage::
 
     python -m s2a2_jax.diagnose runs/localization_act_oracle_s0 --episodes 0 1
+    python -m s2a2_jax.diagnose runs/li_act_oracle_s0 --swap truth 2 3
 
 prints a table and writes ``diagnose.json`` in the run folder.
 """
@@ -171,6 +179,83 @@ def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
     }
 
 
+def swap_sensitivity(cfg, position: int, key: str, i: int, j: int, every: int = 5) -> dict:
+    """Chunks predicted from the stored observations of the episode at ``position``, as stored
+    and with entries ``i`` and ``j`` of the vector ``key`` exchanged, every ``every`` steps.
+
+    Returns per probed step ``t``: ``chunk_shift_rad`` (mean |swapped - stored| over the chunk's
+    steps and the 7 arm joints), ``err_stored_rad`` and ``err_swapped_rad`` (the same against
+    the demonstration's actions from ``t`` on; steps past its end are left out).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from policies import base as pbase
+    from s2a2_jax import data, workspace
+    from s2a2_jax.evaluate import policy_obs
+
+    trained = workspace.load_trained(cfg)
+    pcfg = trained.policy_config
+    if key not in pcfg.vector_keys or key == "state":
+        allowed = [k for k in pcfg.vector_keys if k != "state"]
+        raise ValueError(f"--swap key {key!r} is not a fact vector of this run; it has {allowed}")
+    width = pbase.VECTOR_DIMS[key]
+    if not (0 <= i < width and 0 <= j < width):
+        raise ValueError(f"--swap entries {i}, {j} must lie in [0, {width}) for {key!r}")
+    model = trained.model(0)
+    hist = getattr(pcfg, "n_obs_steps", 1)
+
+    @jax.jit
+    def chunk(obs):
+        o = pbase.normalize_obs(pcfg, policy_obs(pcfg, obs))
+        o = {k: jnp.repeat(v[:, None], hist, axis=1) for k, v in o.items()}  # a still history
+        return pbase.unnormalize_actions(pcfg, model.sample_actions(o, jax.random.key(0)))
+
+    ep = data.Dataset(workspace.dataset_root(cfg)).episode(position)
+    n = len(ep["action"])
+    steps = np.arange(0, n - 1, every)
+    stored = {k: jnp.asarray(ep[k][steps]) for k in pcfg.obs_keys}
+    vec = np.array(ep[key][steps])
+    vec[:, [i, j]] = vec[:, [j, i]]
+    a_st = np.asarray(chunk(stored))[..., :7]
+    a_sw = np.asarray(chunk({**stored, key: jnp.asarray(vec)}))[..., :7]
+    h = a_st.shape[1]
+    rows = []
+    for r, t in enumerate(steps):
+        m = min(h, n - t)
+        demo = ep["action"][t : t + m, :7]
+        rows.append({
+            "step": int(t),
+            "chunk_shift_rad": round(float(np.abs(a_sw[r] - a_st[r]).mean()), 5),
+            "err_stored_rad": round(float(np.abs(a_st[r, :m] - demo).mean()), 5),
+            "err_swapped_rad": round(float(np.abs(a_sw[r, :m] - demo).mean()), 5),
+        })  # fmt: skip
+    return {"position": int(position), "key": key, "swap": [int(i), int(j)], "steps": rows}
+
+
+def format_swap(rep: dict) -> str:
+    rows = rep["steps"]
+    shift = np.array([r["chunk_shift_rad"] for r in rows])
+    top = rows[int(shift.argmax())]
+    return "\n".join([
+        f"episode at position {rep['position']}: {rep['key']}[{rep['swap'][0]}] <-> "
+        f"[{rep['swap'][1]}] moves the predicted chunk by {shift.mean():.4f} rad on average, "
+        f"most at step {top['step']} ({top['chunk_shift_rad']:.4f} rad; against the "
+        f"demonstration there: stored {top['err_stored_rad']:.4f}, swapped "
+        f"{top['err_swapped_rad']:.4f})",
+        "  step  shift  err(stored)  err(swapped)",
+        *(f"  {r['step']:4d}  {r['chunk_shift_rad']:.4f}  {r['err_stored_rad']:.4f}       "
+          f"{r['err_swapped_rad']:.4f}" for r in rows[:: max(1, len(rows) // 25)]),
+    ])  # fmt: skip
+
+
+def workspace_config(out_dir: str | Path):
+    """The saved run config of the run folder ``out_dir``."""
+    from s2a2_jax import workspace
+
+    return workspace.load_run_config(Path(out_dir))
+
+
 def diagnose(out_dir: str | Path, positions=None, train_only: bool = True) -> dict:
     """Every requested stored episode of the run in ``out_dir``; writes ``diagnose.json``.
 
@@ -233,12 +318,33 @@ def main(argv=None) -> dict:
         "--episodes", type=int, nargs="+", default=None,
         help="dataset positions (default: the first two training demonstrations)",
     )  # fmt: skip
+    p.add_argument(
+        "--swap", nargs=3, metavar=("KEY", "I", "J"), default=None,
+        help="instead: the chunks with entries I and J of the fact vector KEY exchanged "
+        "(e.g. truth 2 3, the sound's one-hot), against the stored ones",
+    )  # fmt: skip
     a = p.parse_args(argv)
     if not (Path(a.run_dir) / "run_config.json").is_file():
         p.error(f"{a.run_dir!r} holds no run_config.json (not a trained run folder)")
+    if a.swap is not None:
+        from s2a2_jax import workspace
+
+        key, i, j = a.swap[0], *_ints(p, a.swap[1:])
+        cfg = workspace.load_run_config(a.run_dir)
+        reps = [swap_sensitivity(cfg, pos, key, i, j) for pos in (a.episodes or [0, 1])]
+        (Path(a.run_dir) / "swap.json").write_text(json.dumps(reps, indent=1))
+        print("\n".join(format_swap(r) for r in reps))
+        return {"swap": reps}
     report = diagnose(a.run_dir, a.episodes)
     print(format_report(report))
     return report
+
+
+def _ints(p, xs) -> list[int]:
+    try:
+        return [int(x) for x in xs]
+    except ValueError:
+        p.error(f"--swap KEY I J: I and J must be integers, got {xs}")
 
 
 if __name__ == "__main__":

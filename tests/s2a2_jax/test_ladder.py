@@ -59,6 +59,19 @@ def test_trained_oracle_policy_matches_its_own_demonstrations(tmp_path):
     assert demo["final_dist_to_target_box_m"] < scene.BOX_INNER_HALF_M * np.sqrt(2), demo
     assert rep["closed_loop_end"] in ("success", "failure", "error", "time limit"), rep
 
+    # The swap probe on the same run: exchanging an entry with itself changes nothing,
+    # exchanging the target object's one-hot moves the chunks, and a key the run does not
+    # read is refused by name.
+    run_cfg = diagnose.workspace_config(run_dir)
+    pos = _train_position(run_dir)
+    same = diagnose.swap_sensitivity(run_cfg, pos, "truth", 0, 0, every=40)["steps"]
+    assert same and all(r["chunk_shift_rad"] == 0.0 for r in same), same
+    assert same[0]["err_stored_rad"] == same[0]["err_swapped_rad"]
+    moved = diagnose.swap_sensitivity(run_cfg, pos, "truth", 0, 1, every=40)["steps"]
+    assert max(r["chunk_shift_rad"] for r in moved) > 1e-4, moved
+    with pytest.raises(ValueError, match="'heard' is not a fact vector of this run"):
+        diagnose.swap_sensitivity(run_cfg, pos, "heard", 0, 1)
+
 
 def _train_position(run_dir) -> int:
     split = run_dir / "split.json"  # absent when no demonstration was held out
