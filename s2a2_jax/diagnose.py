@@ -179,13 +179,15 @@ def diagnose_episode(cfg, position: int, executor=None, pipeline=None) -> dict:
     }
 
 
-def swap_sensitivity(cfg, position: int, key: str, i: int, j: int, every: int = 5) -> dict:
-    """Chunks predicted from the stored observations of the episode at ``position``, as stored
-    and with entries ``i`` and ``j`` of the vector ``key`` exchanged, every ``every`` steps.
+def swap_sensitivity(cfg, positions, key: str, i: int, j: int, every: int = 5) -> list[dict]:
+    """Chunks predicted from the stored observations of the episodes at ``positions``, as
+    stored and with entries ``i`` and ``j`` of the vector ``key`` exchanged, every ``every``
+    steps (the model is loaded once for all of them).
 
-    Returns per probed step ``t``: ``chunk_shift_rad`` (mean |swapped - stored| over the chunk's
-    steps and the 7 arm joints), ``err_stored_rad`` and ``err_swapped_rad`` (the same against
-    the demonstration's actions from ``t`` on; steps past its end are left out).
+    Returns one record per episode with, per probed step ``t``: ``chunk_shift_rad`` (mean
+    |swapped - stored| over the chunk's steps and the 7 arm joints), ``err_stored_rad`` and
+    ``err_swapped_rad`` (the same against the demonstration's actions from ``t`` on; steps past
+    its end are left out).
     """
     import jax
     import jax.numpy as jnp
@@ -211,7 +213,13 @@ def swap_sensitivity(cfg, position: int, key: str, i: int, j: int, every: int = 
         o = {k: jnp.repeat(v[:, None], hist, axis=1) for k, v in o.items()}  # a still history
         return pbase.unnormalize_actions(pcfg, model.sample_actions(o, jax.random.key(0)))
 
-    ep = data.Dataset(workspace.dataset_root(cfg)).episode(position)
+    ds = data.Dataset(workspace.dataset_root(cfg))
+    return [_swap_episode(ds.episode(p), int(p), chunk, pcfg, key, i, j, every) for p in positions]
+
+
+def _swap_episode(ep, position, chunk, pcfg, key, i, j, every) -> dict:
+    import jax.numpy as jnp
+
     n = len(ep["action"])
     steps = np.arange(0, n - 1, every)
     stored = {k: jnp.asarray(ep[k][steps]) for k in pcfg.obs_keys}
@@ -230,7 +238,7 @@ def swap_sensitivity(cfg, position: int, key: str, i: int, j: int, every: int = 
             "err_stored_rad": round(float(np.abs(a_st[r, :m] - demo).mean()), 5),
             "err_swapped_rad": round(float(np.abs(a_sw[r, :m] - demo).mean()), 5),
         })  # fmt: skip
-    return {"position": int(position), "key": key, "swap": [int(i), int(j)], "steps": rows}
+    return {"position": position, "key": key, "swap": [int(i), int(j)], "steps": rows}
 
 
 def format_swap(rep: dict) -> str:
@@ -247,13 +255,6 @@ def format_swap(rep: dict) -> str:
         *(f"  {r['step']:4d}  {r['chunk_shift_rad']:.4f}  {r['err_stored_rad']:.4f}       "
           f"{r['err_swapped_rad']:.4f}" for r in rows[:: max(1, len(rows) // 25)]),
     ])  # fmt: skip
-
-
-def workspace_config(out_dir: str | Path):
-    """The saved run config of the run folder ``out_dir``."""
-    from s2a2_jax import workspace
-
-    return workspace.load_run_config(Path(out_dir))
 
 
 def diagnose(out_dir: str | Path, positions=None, train_only: bool = True) -> dict:
@@ -331,7 +332,7 @@ def main(argv=None) -> dict:
 
         key, i, j = a.swap[0], *_ints(p, a.swap[1:])
         cfg = workspace.load_run_config(a.run_dir)
-        reps = [swap_sensitivity(cfg, pos, key, i, j) for pos in (a.episodes or [0, 1])]
+        reps = swap_sensitivity(cfg, a.episodes or [0, 1], key, i, j)
         (Path(a.run_dir) / "swap.json").write_text(json.dumps(reps, indent=1))
         print("\n".join(format_swap(r) for r in reps))
         return {"swap": reps}

@@ -62,12 +62,14 @@ def test_trained_oracle_policy_matches_its_own_demonstrations(tmp_path):
     # The swap probe on the same run: exchanging an entry with itself changes nothing,
     # exchanging the target object's one-hot moves the chunks, and a key the run does not
     # read is refused by name.
-    run_cfg = diagnose.workspace_config(run_dir)
-    pos = _train_position(run_dir)
-    same = diagnose.swap_sensitivity(run_cfg, pos, "truth", 0, 0, every=40)["steps"]
+    from s2a2_jax import workspace
+
+    run_cfg = workspace.load_run_config(run_dir)
+    pos = [_train_position(run_dir)]
+    same = diagnose.swap_sensitivity(run_cfg, pos, "truth", 0, 0, every=40)[0]["steps"]
     assert same and all(r["chunk_shift_rad"] == 0.0 for r in same), same
     assert same[0]["err_stored_rad"] == same[0]["err_swapped_rad"]
-    moved = diagnose.swap_sensitivity(run_cfg, pos, "truth", 0, 1, every=40)["steps"]
+    moved = diagnose.swap_sensitivity(run_cfg, pos, "truth", 0, 1, every=40)[0]["steps"]
     assert max(r["chunk_shift_rad"] for r in moved) > 1e-4, moved
     with pytest.raises(ValueError, match="'heard' is not a fact vector of this run"):
         diagnose.swap_sensitivity(run_cfg, pos, "heard", 0, 1)
