@@ -97,8 +97,11 @@ class ExpertConfig:
     """Move from the current pose to above the object."""
     descend_s: float = 1.0
     """Descend to the grasp height."""
-    grasp_s: float = 0.6
-    """Close the fingers (and let them squeeze) while holding still."""
+    grasp_s: float = 0.3
+    """Close the fingers while holding still; the lift follows as soon as the finger command has
+    ramped shut (0.04 m at ``finger_speed_m_s``: 0.27 s). Fingers stopped on the cube while the
+    command squeezes on are a wait the observation does not show, so it is kept to a few steps
+    (a 0.6 s grasp left 19 motionless steps before the lift)."""
     lift_s: float = 1.6
     """Lift the object."""
     shake_s: float = 1.6
@@ -115,6 +118,14 @@ class ExpertConfig:
     """Settle above the box opening (moves only if ``release_z_m`` differs from ``lift_z_m``)."""
     release_s: float = 0.5
     """Open the fingers above the box floor."""
+    handover_lead_s: float = 0.3
+    """The lift and the carry hand over to the next phase this long before their interpolation
+    ends, and have no settling hold: the carry starts while the lift still rises its last
+    millimetre, the fingers start opening while the arm still closes the last few millimetres
+    above the box. A policy that sees only the present cannot time a wait: with the slow
+    minimum-jerk tails and holds, the expert stood still 22 steps above the box before opening
+    (trained policies held the cube there until the time limit) and 12-15 steps at the top of
+    the lift, where the two boxes' carries part. 0 restores the settling holds."""
     retreat_s: float = 1.0
     """Move up and away from the box."""
     move_fraction: float = 0.8
@@ -159,7 +170,14 @@ class ExpertConfig:
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name.endswith("_s") and not (np.isfinite(v) and v > 0):
+            if f.name == "handover_lead_s":
+                shortest = min(self.lift_s, self.carry_s)
+                if not (np.isfinite(v) and 0 <= v < shortest):
+                    raise ValueError(
+                        f"handover_lead_s must be in [0, {shortest}) s (the shorter of lift_s "
+                        f"and carry_s), got {v}"
+                    )
+            elif f.name.endswith("_s") and not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{f.name} must be a positive duration in s, got {v}")
         if not 0 < self.move_fraction <= 1:
             raise ValueError(f"move_fraction must be in (0, 1], got {self.move_fraction}")
@@ -273,6 +291,17 @@ class Expert:
         self.durations = np.maximum(1, np.round(np.asarray(cfg.durations_s()) / self.dt)).astype(
             np.int64
         )
+        # Interpolation length of each phase (steps): a moving phase ends with a settling hold of
+        # at most max_hold_s; the lift and the carry have none and end handover_lead_s before
+        # their goal.
+        dur = self.durations.astype(np.float64)
+        self.moves = np.maximum(cfg.move_fraction * dur, dur - cfg.max_hold_s / self.dt)
+        lead = int(round(cfg.handover_lead_s / self.dt))
+        if lead > 0:
+            for p in (LIFT, CARRY):
+                self.moves[p] = dur[p]
+                self.durations[p] = max(1, int(self.durations[p]) - lead)
+        self.moves = self.moves.astype(np.float32)
         self.durations[DONE] = np.iinfo(np.int32).max // 2
         self.max_step = np.asarray(PANDA_MAX_JOINT_SPEED, np.float32) * cfg.speed_fraction * self.dt
 
@@ -345,7 +374,7 @@ class Expert:
         cfg = self.config
         goal_pos, goal_yaw = self._goal(es, info)
         dur = jnp.asarray(self.durations)[es.phase].astype(jnp.float32)
-        move = jnp.maximum(cfg.move_fraction * dur, dur - cfg.max_hold_s / self.dt)
+        move = jnp.asarray(self.moves)[es.phase]
         s = _min_jerk((es.t.astype(jnp.float32) + 1.0) / jnp.maximum(1.0, move))
         pos = es.start_pos + s * (goal_pos - es.start_pos)
         yaw = es.start_yaw + s * (goal_yaw - es.start_yaw)

@@ -8,6 +8,7 @@ discarded, its attempt replayed.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from concurrent.futures import ThreadPoolExecutor
@@ -120,6 +121,8 @@ def collect(
     noise = action_noise or expert.ActionNoise()
     meta = _open_or_create(root, task, image_size, seed, audio_rate_hz, noise)
     _drop_unrecorded(root, meta)
+    if len(meta["episodes"]) < n_episodes:
+        check_expert(meta, root / META_FILE)
     if len(meta["episodes"]) < n_episodes and (meta.get("complete") or "stats_digest" in meta):
         # Extending a finished dataset: mark it incomplete on disk first, so a run killed
         # during the extension is never taken for finished with statistics of fewer episodes.
@@ -205,6 +208,40 @@ def collect(
     meta["complete"] = True
     atomic_json(root / META_FILE, meta)
     return root
+
+
+def expert_record() -> dict:
+    """The scripted expert's settings (``envs.expert.ExpertConfig``) as stored in
+    ``dataset.json`` under ``"expert"``: its timing shapes every demonstration."""
+    return dataclasses.asdict(expert.ExpertConfig())
+
+
+def check_expert(meta: dict, path: Path) -> None:
+    """Refuses to add episodes of today's expert to a dataset whose episodes another expert
+    played (or whose record predates the ``"expert"`` field, so that cannot be told): one
+    dataset would hold two behaviours at one state. Reading such a dataset stays allowed.
+
+    Raises:
+        DatasetError: naming the differing settings and the way out.
+    """
+    have, want = meta.get("expert"), expert_record()
+    if not meta["episodes"] and have is None:
+        meta["expert"] = want
+        return
+    if have is None:
+        raise DatasetError(
+            f"{path}: the {len(meta['episodes'])} episodes here were collected before datasets "
+            "recorded the expert's settings, so whether today's expert plays as they do cannot "
+            "be told; extending it could mix two behaviours. Use another --data-dir or delete "
+            "the folder"
+        )
+    diff = {k: (have.get(k), v) for k, v in want.items() if have.get(k) != v}
+    if diff:
+        named = ", ".join(f"{k}: {a!r} there, {b!r} now" for k, (a, b) in sorted(diff.items()))
+        raise DatasetError(
+            f"{path}: the episodes here were played by an expert with other settings ({named}); "
+            "use another --data-dir or delete the folder"
+        )
 
 
 def episode_reset_key(key, index):
@@ -308,6 +345,7 @@ def _open_or_create(
     root.mkdir(parents=True, exist_ok=True)
     meta = new_meta(task, image_size, audio_rate_hz, seed)
     meta["audio_preroll"] = True
+    meta["expert"] = expert_record()
     if noise.joint_rad > 0:
         meta["action_noise"] = noise.record()
     return meta

@@ -206,9 +206,11 @@ def _check_episode(env, o, i, keys, task, n_steps):
 
 
 #: Longest stretch of control steps the expert may stand still (joints and fingers move less
-#: than :data:`STILL_TOL` per step): below the quick preset's 20-step ACT chunk (the old
-#: expert: 32; measured now 15 for localization, 17 for identification).
-MAX_STILL_STEPS = 19
+#: than :data:`STILL_TOL` per step): well below the quick preset's 20-step ACT chunk. The first
+#: expert stood still 32 steps above the box; with settling holds capped, 19-22 (the grasp's
+#: squeeze, the top of the lift, above the box); with the handovers (``handover_lead_s``) and
+#: the short grasp, 7 (li).
+MAX_STILL_STEPS = 10
 STILL_TOL = 5e-4
 
 

@@ -217,3 +217,30 @@ def test_evaluating_a_replay_of_the_demos_reaches_their_success(collected):
     # Another compiled program (the evaluator's scan) replays the contacts with float round-off
     # of its own: the episode ends where it did, to within a few steps.
     assert abs(int(res.steps_to_done[0]) - length) <= 3, (res.steps_to_done, length)
+
+
+@pytest.mark.slow
+def test_extending_refuses_another_experts_episodes(collected, tmp_path):
+    """The expert's settings travel with the dataset; adding episodes of an expert with other
+    settings (or to a record that predates the field) is refused by name, before any play,
+    while a finished dataset of another expert can still be read."""
+    from s2a2_jax.data import DatasetError
+
+    root, _ = collected
+    meta = json.loads((root / "dataset.json").read_text())
+    assert meta["expert"] == collect.expert_record()
+    kw = dict(image_size=SIZE, episode_steps=STEPS, batch=1, progress=False,
+              env_overrides=PHYSICS)  # fmt: skip
+    other = tmp_path / "other"
+    shutil.copytree(root, other)
+    changed = dict(meta, expert=dict(meta["expert"], grasp_s=0.6))
+    (other / "dataset.json").write_text(json.dumps(changed))
+    assert len(data.Dataset(other)) == len(meta["episodes"])
+    collect.collect("localization", len(meta["episodes"]), 7, other, **kw)  # nothing to add
+    now = collect.expert_record()["grasp_s"]
+    with pytest.raises(DatasetError, match=rf"grasp_s: 0\.6 there, {now!r} now"):
+        collect.collect("localization", len(meta["episodes"]) + 1, 7, other, **kw)
+    older = {k: v for k, v in meta.items() if k != "expert"}
+    (other / "dataset.json").write_text(json.dumps(older))
+    with pytest.raises(DatasetError, match="recorded the expert"):
+        collect.collect("localization", len(meta["episodes"]) + 1, 7, other, **kw)
