@@ -73,6 +73,10 @@ class LadderConfig:
     GPU, 100 or more)."""
     steps: int | None = None
     """Training steps (None: :data:`POLICY_SETTINGS`)."""
+    val_every: int | None = None
+    """Held-out check every this many training steps (None: the quick preset's). Diffusion's
+    check samples every held-out chunk in full, which on a 2-core CPU triples its training
+    time at the preset's 50; a few checks (e.g. 2,500) keep the curve and cost little."""
     replay_episodes: int = 2
     eval_on: str = "new"
     """Where evaluation episodes start: ``new`` (fresh scenes, as ``train.py`` evaluates: the
@@ -110,6 +114,8 @@ def run_config(lc: LadderConfig, task: str, policy: str, condition: str):
     s = dict(POLICY_SETTINGS[policy])
     if lc.steps is not None:
         s["steps"] = lc.steps
+    if lc.val_every is not None:
+        s["val_every"] = lc.val_every
     s["model"] = ModelOverrides(**s.pop("model", {}))
     if lc.collect_batch is not None:
         s["collect_batch"] = lc.collect_batch
@@ -331,6 +337,11 @@ def main(argv=None) -> dict:
         "starts (proves the closed loop without asking for generalization)",
     )  # fmt: skip
     p.add_argument("--steps", type=int, default=None, help="training steps (default: per policy)")
+    p.add_argument(
+        "--val-every", type=int, default=None, metavar="STEPS",
+        help="held-out check every STEPS training steps (default: the quick preset's 50; "
+        "Diffusion's samples in full, so on a CPU pass e.g. 2500)",
+    )  # fmt: skip
     p.add_argument(
         "--collect-batch", type=int, default=None, metavar="N",
         help="demonstrations collected in parallel (default: the quick preset's 8; on a GPU, 100+)",

@@ -22,6 +22,18 @@ def test_ladder_config_refuses_paper_conditions():
         ladder.LadderConfig(conditions=("s2a2",))
 
 
+def test_ladder_passes_its_budget_to_the_run():
+    """The ladder's own budget flags reach each cell's RunConfig (li gets twice the
+    demonstrations); unset, the quick preset's held-out cadence stays."""
+    default = ladder.run_config(ladder.LadderConfig(), "li", "diffusion", "oracle")
+    lc = ladder.LadderConfig(episodes=7, steps=123, val_every=2500)
+    cfg = ladder.run_config(lc, "li", "diffusion", "oracle")
+    assert (cfg.episodes, cfg.steps, cfg.val_every) == (14, 123, 2500)
+    assert default.val_every != 2500 and default.episodes == 2 * ladder.LadderConfig().episodes
+    with pytest.raises(ValueError, match="--val-every must be >= 0"):
+        ladder.run_config(ladder.LadderConfig(val_every=-1), "li", "act", "oracle")
+
+
 @pytest.mark.slow
 def test_trained_oracle_policy_matches_its_own_demonstrations(tmp_path):
     """Rung 1 at CI size, through the real collection and trainer, checked by the diagnosis:
