@@ -30,7 +30,8 @@ class EvalResult:
         steps_to_done: (N,) int, control steps until the episode ended (n_steps if it never did).
         success_rate: fraction of successful episodes.
         ci95: (low, high) Wilson 95% interval of the success rate.
-        records: per-episode dicts (index, success, steps, sound id, source position).
+        records: per-episode dicts (index, success, steps, outcome (:data:`OUTCOMES`), sound
+            id, source position, the target object's final position).
         frames: for a video, else None: the :data:`VIDEO_KEYS` arrays (n_video, T, ...) (the
             observation after each step, the acoustic scene before it) and ``sound_id``,
             ``sound_offset`` (n_video,) to re-render the microphone signals.
@@ -44,13 +45,47 @@ class EvalResult:
     frames: dict[str, np.ndarray] | None = None
     latents: dict[str, np.ndarray] | None = None
 
+    @property
+    def outcomes(self) -> dict[str, int]:
+        """Episodes per :data:`OUTCOMES` entry (all of them, zeros included)."""
+        got = [r.get("outcome") for r in self.records]
+        return {o: got.count(o) for o in OUTCOMES}
+
     def summary(self) -> str:
         lo, hi = self.ci95
         n = len(self.success)
-        return (
+        text = (
             f"success {self.success_rate * 100:.1f}% ({int(self.success.sum())}/{n}), "
             f"95% CI [{lo * 100:.1f}, {hi * 100:.1f}]%"
         )
+        failed = {k: v for k, v in self.outcomes.items() if k != "success" and v}
+        if failed:
+            text += "; failures: " + ", ".join(
+                f"{v} {k.replace('_', ' ')}" for k, v in failed.items()
+            )
+        return text
+
+
+#: How an episode ended (``records[i]["outcome"]``, ``EvalResult.outcomes``): placed in the
+#: right box; a wrong placement (the target in another box or another object in a box); a
+#: physics error; or the time limit with the target object still lifted (more than
+#: :data:`LIFTED_M` above its resting height: held, or stuck on a wall) or resting (on the
+#: table or a box rim: never lifted, dropped, or put down outside).
+OUTCOMES = ("success", "wrong_placement", "error", "time_limit_lifted", "time_limit_resting")
+LIFTED_M = 0.02
+
+
+def outcome_codes(metrics: dict, target_pos: jax.Array) -> jax.Array:
+    """(n,) int32 index into :data:`OUTCOMES` from the env's final ``metrics`` (each (n,)) and
+    the target object's final position (n, 3)."""
+    from envs import scene
+
+    rest_z = scene.TABLE_Z_M + scene.OBJECT_HALF_SIZE_M
+    lifted = target_pos[:, 2] > rest_z + LIFTED_M
+    code = jnp.where(lifted, 3, 4)
+    code = jnp.where(metrics["error"] > 0, 2, code)
+    code = jnp.where(metrics["failure"] > 0, 1, code)
+    return jnp.where(metrics["success"] > 0, 0, code).astype(jnp.int32)
 
 
 #: Per-step arrays kept for the video episodes (``EvalResult.frames``, each (n_video, T, ...)).
@@ -203,10 +238,14 @@ def make_rollout(
         ps, _, done, success, t_done = carry
         info = ps.env.info
         n = done.shape[0]
+        target_pos = info["object_pos"][jnp.arange(n), info["target_object"]]
+        metrics = dict(ps.env.metrics, success=success.astype(jnp.float32))
         return {
             "success": success,
             "done": done,
             "steps_to_done": t_done,
+            "outcome": outcome_codes(metrics, target_pos),
+            "target_pos": target_pos,
             "sound_id": info["sound_id"],
             "source_pos": info["source_pos"],
             "sound_offset": getattr(ps, "sound_offset", jnp.zeros((n,), jnp.int32)),
@@ -339,8 +378,11 @@ def evaluate(
                 on_episodes(i + 1, n_episodes)
         out = {
             k_: np.concatenate([np.asarray(o[k_]) for o in outs])
-            for k_ in ("success", "done", "steps_to_done", "sound_id", "source_pos", "sound_offset")
-        }
+            for k_ in (
+                "success", "done", "steps_to_done", "outcome", "target_pos", "sound_id",
+                "source_pos", "sound_offset",
+            )
+        }  # fmt: skip
         out["frames"] = {
             k_: np.concatenate([o["frames"][k_] for o in outs if k_ in o["frames"]], axis=1)
             for k_ in outs[0]["frames"]
@@ -352,8 +394,10 @@ def evaluate(
             "episode": i,
             "success": bool(success[i]),
             "steps": int(out["steps_to_done"][i]),
+            "outcome": OUTCOMES[int(out["outcome"][i])],
             "sound_id": int(out["sound_id"][i]),
             "source_pos": [float(v) for v in np.asarray(out["source_pos"][i])],
+            "target_pos": [float(v) for v in np.asarray(out["target_pos"][i])],
         }
         for i in range(n_episodes)
     ]

@@ -228,6 +228,7 @@ def policy_cell(lc: LadderConfig, task: str, policy: str, condition: str) -> dic
         run.stage_collect(cfg)
         run.stage_train(cfg)
         t_train = time.perf_counter() - t0
+        outcomes = None
         if lc.eval_on == "demos":
             k, n, eval_s = _eval_on_demos(lc, cfg)
         else:
@@ -235,11 +236,12 @@ def policy_cell(lc: LadderConfig, task: str, policy: str, condition: str) -> dic
             n = cfg.eval_episodes
             k = int(round(summary["success_rate_mean"] * n))
             eval_s = summary["eval_seconds"]
+            outcomes = summary["outcomes_per_seed"][0]
         return _cell(
             task, RUNGS[condition], policy, condition, k, n, train_steps=cfg.steps,
             batch_size=cfg.batch_size, lr_scale=cfg.lr_scale, episodes=cfg.episodes,
             image_size=cfg.image_size, train_seconds=t_train, eval_seconds=eval_s,
-            eval_on=lc.eval_on,
+            eval_on=lc.eval_on, outcomes=outcomes,
         )  # fmt: skip
 
     suffix = "_on_demos" if lc.eval_on == "demos" else ""

@@ -392,6 +392,7 @@ def stage_eval(cfg: RunConfig) -> dict:
         "episodes_per_seed": cfg.eval_episodes,
         "success_rate_per_seed": rates.tolist(),
         "ci95_per_seed": [list(r.ci95) for r in results],
+        "outcomes_per_seed": [r.outcomes for r in results],
         "success_rate_mean": float(rates.mean()),
         "success_rate_std": float(rates.std()),
         "eval_seconds": dt,

@@ -170,6 +170,10 @@ def cell_record(task: str, policy: str, condition: str, cfg, eval_summary: dict)
     mean = sum(rates) / len(rates)
     std = (sum((r - mean) ** 2 for r in rates) / len(rates)) ** 0.5
     paper = PAPER_TABLE.get((condition, policy, task))
+    per_seed = eval_summary.get("outcomes_per_seed")  # older eval.json files lack it
+    outcomes = None
+    if per_seed:
+        outcomes = {o: sum(int(s.get(o, 0)) for s in per_seed) for o in per_seed[0]}
     return {
         "task": task,
         "policy": policy,
@@ -185,6 +189,7 @@ def cell_record(task: str, policy: str, condition: str, cfg, eval_summary: dict)
         "successes": k,
         "trials": n * len(rates),
         "ci95_pooled": [lo, hi],
+        "outcomes": outcomes,
         "paper_percent": list(paper) if paper else None,
         "device": device_name(),
         "commit": commit_hash(),

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from flax import struct
 
+from envs import scene
 from s2a2_jax import evaluate as ev
 
 
@@ -17,6 +18,9 @@ def test_wilson_interval_matches_formula():
     assert ev.wilson_interval(10, 10)[1] == pytest.approx(1.0)
     with pytest.raises(ValueError):
         ev.wilson_interval(3, 2)
+
+
+REST_Z = scene.TABLE_Z_M + scene.OBJECT_HALF_SIZE_M
 
 
 @struct.dataclass
@@ -39,12 +43,16 @@ class _ToyPipeline:
     unroll_physics = False
 
     def _state(self, x, goal):
+        # The "object" rides 5 cm above its resting height while its goal is out of reach.
+        z = REST_Z + jnp.where(goal > 1.5, 0.05, 0.0)
         info = {"sound_id": jnp.int32(0), "source_pos": jnp.stack([goal, goal, goal])}
+        info |= {"object_pos": jnp.stack([x, goal, z])[None], "target_object": jnp.int32(0)}
         near = jnp.abs(x - goal) < 0.05
         done = near | (x > 2.0)
         obs = {"state": jnp.stack([x, goal]), "rgb": x[None], "spatial_map": x[None]}
         obs |= {"spectrogram": x[None]}
-        return _ToyState(_ToyEnv(info, done.astype(jnp.float32), {"success": near * 1.0}), obs)
+        metrics = {"success": near * 1.0, "failure": (x > 2.0) * 1.0, "error": 0.0 * x}
+        return _ToyState(_ToyEnv(info, done.astype(jnp.float32), metrics), obs)
 
     def reset(self, key):
         return self._state(jnp.float32(0.0), jax.random.uniform(key, (), jnp.float32, 0.2, 1.7))
@@ -77,7 +85,36 @@ def test_stepwise_rollout_equals_scanned():
     )
     ok = np.asarray(scanned["success"])
     assert 0 < ok.sum() < len(ok)  # some goals reached, some not: both branches are covered
-    for k in ("success", "done", "steps_to_done", "sound_id", "source_pos"):
+    for k in (
+        "success",
+        "done",
+        "steps_to_done",
+        "outcome",
+        "target_pos",
+        "sound_id",
+        "source_pos",
+    ):
         np.testing.assert_array_equal(stepwise[k], scanned[k])
+    # Reached goals are successes; the unreachable ones run out of time with the object lifted.
+    names = [ev.OUTCOMES[c] for c in scanned["outcome"]]
+    assert names == ["success" if o else "time_limit_lifted" for o in ok]
     for k, v in scanned["frames"].items():
         np.testing.assert_array_equal(stepwise["frames"][k], v)
+
+
+def test_outcome_codes_rank_success_over_failure_over_error_over_height():
+    rest = REST_Z
+    m = {
+        "success": jnp.array([1.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+        "failure": jnp.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0]),
+        "error": jnp.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0]),
+    }
+    z = jnp.array([rest, rest, rest + 0.1, rest + ev.LIFTED_M + 1e-3, rest + ev.LIFTED_M - 1e-3, 0])
+    pos = jnp.stack([jnp.zeros(6), jnp.zeros(6), z], -1)
+    got = [ev.OUTCOMES[c] for c in np.asarray(ev.outcome_codes(m, pos))]
+    assert got == ["success", "wrong_placement", "error", "time_limit_lifted",
+                   "time_limit_resting", "success"]  # fmt: skip
+    res = ev.EvalResult(np.array([True, False]), np.array([3, 9]), 0.5, (0.1, 0.9),
+                        [{"outcome": "success"}, {"outcome": "time_limit_resting"}])  # fmt: skip
+    assert res.outcomes["time_limit_resting"] == 1 and sum(res.outcomes.values()) == 2
+    assert res.summary().endswith("failures: 1 time limit resting")

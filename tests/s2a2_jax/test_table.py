@@ -59,6 +59,7 @@ def test_grid_runs_each_cell_once_and_resumes(tmp_path):
     assert rec["paper_percent"] == [73.0, 5.6]
     assert rec["budget"]["steps"] == 4 and rec["budget"]["n_seeds"] == 2
     assert rec["execution"] == {"temporal_ensemble_coeff": 0.1, "n_action_steps": 1}
+    assert rec["outcomes"] is None  # an eval.json without outcomes (older runs)
     assert '"temporal_ensemble_coeff": 0.1' in (tmp_path / "table.md").read_text()
     # A second call (a killed campaign continued) runs only the missing cell.
     (tmp_path / "cells" / "localization_vqbet_s2a2.json").unlink()
@@ -134,6 +135,9 @@ def test_table_stage_on_the_ci_preset(tmp_path):
         assert c["budget"]["image_size"] == 32 and 0.0 <= c["success_rate_mean"] <= 1.0
         # The execution rule the cell was evaluated with (the flag, not the preset's 0.01).
         assert c["execution"]["temporal_ensemble_coeff"] == 0.1
+        # How every trial ended, summed over the seeds: the successes among them.
+        assert sum(c["outcomes"].values()) == c["trials"]
+        assert c["outcomes"]["success"] == c["successes"]
         assert (tmp_path / "runs" / table.cell_name(c["task"], "act", c["condition"])).is_dir()
     assert "| S2A2 | ACT |" in (res / "table.md").read_text()
     assert (res / "table.png").is_file() and (res / "table.csv").is_file()
