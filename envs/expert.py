@@ -118,14 +118,20 @@ class ExpertConfig:
     """Settle above the box opening (moves only if ``release_z_m`` differs from ``lift_z_m``)."""
     release_s: float = 0.5
     """Open the fingers above the box floor."""
-    handover_lead_s: float = 0.3
-    """The lift and the carry hand over to the next phase this long before their interpolation
-    ends, and have no settling hold: the carry starts while the lift still rises its last
-    millimetre, the fingers start opening while the arm still closes the last few millimetres
-    above the box. A policy that sees only the present cannot time a wait: with the slow
-    minimum-jerk tails and holds, the expert stood still 22 steps above the box before opening
-    (trained policies held the cube there until the time limit) and 12-15 steps at the top of
-    the lift, where the two boxes' carries part. 0 restores the settling holds."""
+    lift_lead_s: float = 0.3
+    """The lift hands over to the carry this long before its interpolation ends, with no
+    settling hold: the carry starts while the lift still rises its last millimetre. A policy
+    that sees only the present cannot time a wait; the lift's slow minimum-jerk tail and hold
+    left the arm motionless 12-15 control steps at the top of the lift, where the two boxes'
+    carries part."""
+    carry_lead_s: float = 0.0
+    """The carry has no settling hold and hands over (to ``lower``, then the release) this long
+    before its interpolation ends. With its tail and hold the expert stood still 22 steps above
+    the box before the fingers opened, longer than ACT's chunk of 20: trained policies held the
+    cube there until the time limit. At 0 the fingers open as the arm arrives, after at most 13
+    motionless steps, so a policy at rest above the box still finds the opening inside its
+    chunk; a lead (the fingers opening while the arm still moves) leaves no such resting state
+    in the demonstrations, and a policy that comes to rest short of the box does not open."""
     retreat_s: float = 1.0
     """Move up and away from the box."""
     move_fraction: float = 0.8
@@ -170,12 +176,11 @@ class ExpertConfig:
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name == "handover_lead_s":
-                shortest = min(self.lift_s, self.carry_s)
-                if not (np.isfinite(v) and 0 <= v < shortest):
+            if f.name in ("lift_lead_s", "carry_lead_s"):
+                phase_s = self.lift_s if f.name == "lift_lead_s" else self.carry_s
+                if not (np.isfinite(v) and 0 <= v < phase_s):
                     raise ValueError(
-                        f"handover_lead_s must be in [0, {shortest}) s (the shorter of lift_s "
-                        f"and carry_s), got {v}"
+                        f"{f.name} must be in [0, {phase_s}) s (its phase's duration), got {v}"
                     )
             elif f.name.endswith("_s") and not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{f.name} must be a positive duration in s, got {v}")
@@ -292,15 +297,14 @@ class Expert:
             np.int64
         )
         # Interpolation length of each phase (steps): a moving phase ends with a settling hold of
-        # at most max_hold_s; the lift and the carry have none and end handover_lead_s before
-        # their goal.
+        # at most max_hold_s; the lift and the carry have none and end their lead before their
+        # goal.
         dur = self.durations.astype(np.float64)
         self.moves = np.maximum(cfg.move_fraction * dur, dur - cfg.max_hold_s / self.dt)
-        lead = int(round(cfg.handover_lead_s / self.dt))
-        if lead > 0:
-            for p in (LIFT, CARRY):
-                self.moves[p] = dur[p]
-                self.durations[p] = max(1, int(self.durations[p]) - lead)
+        for p, lead_s in ((LIFT, cfg.lift_lead_s), (CARRY, cfg.carry_lead_s)):
+            self.moves[p] = dur[p]
+            lead = int(round(lead_s / self.dt))
+            self.durations[p] = max(1, int(self.durations[p]) - lead)
         self.moves = self.moves.astype(np.float32)
         self.durations[DONE] = np.iinfo(np.int32).max // 2
         self.max_step = np.asarray(PANDA_MAX_JOINT_SPEED, np.float32) * cfg.speed_fraction * self.dt

@@ -208,9 +208,9 @@ def _check_episode(env, o, i, keys, task, n_steps):
 #: Longest stretch of control steps the expert may stand still (joints and fingers move less
 #: than :data:`STILL_TOL` per step): well below the quick preset's 20-step ACT chunk. The first
 #: expert stood still 32 steps above the box; with settling holds capped, 19-22 (the grasp's
-#: squeeze, the top of the lift, above the box); with the handovers (``handover_lead_s``) and
-#: the short grasp, 7 (li).
-MAX_STILL_STEPS = 10
+#: squeeze, the top of the lift, above the box); with the short grasp, the lift's lead and no
+#: hold at the end of the carry, at most 13 (measured on localization: 7).
+MAX_STILL_STEPS = 13
 STILL_TOL = 5e-4
 
 
