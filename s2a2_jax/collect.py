@@ -225,6 +225,13 @@ def check_expert(meta: dict, path: Path) -> None:
         DatasetError: naming the differing settings and the way out.
     """
     have, want = meta.get("expert"), expert_record()
+    if "imported" in meta:
+        raise DatasetError(
+            f"{path}: the {len(meta['episodes'])} episodes here were imported (recorded on a "
+            "robot, not played by the scripted expert); collecting into this folder would mix "
+            "simulated demonstrations with them. Train with --episodes at most "
+            f"{len(meta['episodes'])}, or collect into another --data-dir"
+        )
     if not meta["episodes"] and have is None:
         meta["expert"] = want
         return

@@ -71,7 +71,11 @@ class EvalResult:
 #: physics error; or the time limit with the target object still lifted (more than
 #: :data:`LIFTED_M` above its resting height: held, or stuck on a wall) or resting (on the
 #: table or a box rim: never lifted, dropped, or put down outside).
-OUTCOMES = ("success", "wrong_placement", "error", "time_limit_lifted", "time_limit_resting")
+#: ``time_limit`` where the pipeline reports no object position (stand-ins).
+OUTCOMES = (
+    "success", "wrong_placement", "error", "time_limit_lifted", "time_limit_resting",
+    "time_limit",
+)  # fmt: skip
 LIFTED_M = 0.02
 
 
@@ -82,9 +86,10 @@ def outcome_codes(metrics: dict, target_pos: jax.Array) -> jax.Array:
 
     rest_z = scene.TABLE_Z_M + scene.OBJECT_HALF_SIZE_M
     lifted = target_pos[:, 2] > rest_z + LIFTED_M
-    code = jnp.where(lifted, 3, 4)
-    code = jnp.where(metrics["error"] > 0, 2, code)
-    code = jnp.where(metrics["failure"] > 0, 1, code)
+    code = jnp.where(jnp.isnan(target_pos[:, 2]), 5, jnp.where(lifted, 3, 4))
+    zero = jnp.zeros_like(metrics["success"])
+    code = jnp.where(metrics.get("error", zero) > 0, 2, code)
+    code = jnp.where(metrics.get("failure", zero) > 0, 1, code)
     return jnp.where(metrics["success"] > 0, 0, code).astype(jnp.int32)
 
 
@@ -238,7 +243,10 @@ def make_rollout(
         ps, _, done, success, t_done = carry
         info = ps.env.info
         n = done.shape[0]
-        target_pos = info["object_pos"][jnp.arange(n), info["target_object"]]
+        if "object_pos" in info and "target_object" in info:
+            target_pos = info["object_pos"][jnp.arange(n), info["target_object"]]
+        else:  # a pipeline without objects (a test stand-in): the height is unknown
+            target_pos = jnp.full((n, 3), jnp.nan, jnp.float32)
         metrics = dict(ps.env.metrics, success=success.astype(jnp.float32))
         return {
             "success": success,
@@ -397,7 +405,11 @@ def evaluate(
             "outcome": OUTCOMES[int(out["outcome"][i])],
             "sound_id": int(out["sound_id"][i]),
             "source_pos": [float(v) for v in np.asarray(out["source_pos"][i])],
-            "target_pos": [float(v) for v in np.asarray(out["target_pos"][i])],
+            "target_pos": (
+                None
+                if np.isnan(out["target_pos"][i]).any()
+                else [float(v) for v in np.asarray(out["target_pos"][i])]
+            ),
         }
         for i in range(n_episodes)
     ]

@@ -244,3 +244,8 @@ def test_extending_refuses_another_experts_episodes(collected, tmp_path):
     (other / "dataset.json").write_text(json.dumps(older))
     with pytest.raises(DatasetError, match="recorded the expert"):
         collect.collect("localization", len(meta["episodes"]) + 1, 7, other, **kw)
+    imported = dict(older, imported={"setup": {}, "source_pos": "unknown (zeros)"})
+    (other / "dataset.json").write_text(json.dumps(imported))
+    n = len(meta["episodes"])
+    with pytest.raises(DatasetError, match=rf"imported .*--episodes at most {n}"):
+        collect.collect("localization", len(meta["episodes"]) + 1, 7, other, **kw)
