@@ -206,6 +206,12 @@ class PolicyConfig:
     """Compute dtype (float32 or bfloat16); parameters stay float32."""
     exec_start: int = 0
     """Index in the predicted chunk of the first executed action."""
+    obs_noise: float = 0.0
+    """Training only: std of Gaussian noise added to the state and the condition's other vector
+    inputs, in the units the policy sees (normalized when the config has statistics); 0 is off.
+    The targets stay the demonstrations' absolute joint targets, so a perturbed state is
+    labelled with the command that leads back to the demonstrated path. Evaluation, the
+    held-out check and export never add it."""
 
     def __post_init__(self):
         check_condition(self.condition)
@@ -227,6 +233,8 @@ class PolicyConfig:
         ):
             if getattr(self, f) < 1:
                 raise ValueError(f"{f} must be >= 1, got {getattr(self, f)}")
+        if not (np.isfinite(self.obs_noise) and self.obs_noise >= 0):
+            raise ValueError(f"obs_noise must be a finite std >= 0, got {self.obs_noise}")
         if self.exec_start < 0 or self.exec_start + self.n_action_steps > self.horizon:
             raise ValueError(
                 f"exec_start + n_action_steps = {self.exec_start} + {self.n_action_steps} must be "

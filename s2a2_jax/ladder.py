@@ -74,9 +74,10 @@ class LadderConfig:
     steps: int | None = None
     """Training steps (None: :data:`POLICY_SETTINGS`)."""
     val_every: int | None = None
-    """Held-out check every this many training steps (None: the quick preset's). Diffusion's
-    check samples every held-out chunk in full, which on a 2-core CPU triples its training
-    time at the preset's 50; a few checks (e.g. 2,500) keep the curve and cost little."""
+    """Held-out check every this many training steps (None: the quick preset's 500).
+    Diffusion's check samples every held-out chunk in full, which on a 2-core CPU tripled its
+    training time at a check every 50 steps; a few checks (e.g. 2,500) keep the curve and cost
+    little."""
     replay_episodes: int = 2
     eval_on: str = "new"
     """Where evaluation episodes start: ``new`` (fresh scenes, as ``train.py`` evaluates: the
@@ -85,6 +86,9 @@ class LadderConfig:
     execution, ensembling, gripper units, success detection)."""
     action_noise: float = 0.0
     """Collect the demonstrations with this action noise (rad, ``RunConfig.action_noise``)."""
+    obs_noise: float = 0.0
+    """Train the policies with this observation noise (``--model.obs-noise``: std on the
+    normalized state and facts; 0 off). Its cells are named ``..._obsnoise<std>``."""
     data_dir: str = "data/ladder"
     out_dir: str = "runs/ladder"
     seed: int = 0
@@ -98,6 +102,8 @@ class LadderConfig:
         ):
             for v in values:
                 vocab.check_choice(kind, v, valid)
+        if not (np.isfinite(self.obs_noise) and self.obs_noise >= 0):
+            raise ValueError(f"obs_noise must be a finite std >= 0, got {self.obs_noise}")
 
 
 def wilson(k: int, n: int) -> list[float]:
@@ -116,7 +122,10 @@ def run_config(lc: LadderConfig, task: str, policy: str, condition: str):
         s["steps"] = lc.steps
     if lc.val_every is not None:
         s["val_every"] = lc.val_every
-    s["model"] = ModelOverrides(**s.pop("model", {}))
+    model = dict(s.pop("model", {}))
+    if lc.obs_noise > 0:
+        model["obs_noise"] = lc.obs_noise
+    s["model"] = ModelOverrides(**model)
     if lc.collect_batch is not None:
         s["collect_batch"] = lc.collect_batch
     return preset(
@@ -341,7 +350,7 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=None, help="training steps (default: per policy)")
     p.add_argument(
         "--val-every", type=int, default=None, metavar="STEPS",
-        help="held-out check every STEPS training steps (default: the quick preset's 50; "
+        help="held-out check every STEPS training steps (default: the quick preset's 500; "
         "Diffusion's samples in full, so on a CPU pass e.g. 2500)",
     )  # fmt: skip
     p.add_argument(
@@ -352,6 +361,11 @@ def main(argv=None) -> dict:
         "--action-noise", type=float, default=d.action_noise, metavar="RAD",
         help="collect with DART-style noise on the executed arm commands (std in rad; the "
         "stored actions stay the expert's clean commands)",
+    )  # fmt: skip
+    p.add_argument(
+        "--obs-noise", type=float, default=d.obs_noise, metavar="STD",
+        help="train with Gaussian noise of this std on the normalized state and facts (the "
+        "targets stay the demonstrations' absolute joint targets; 0: off)",
     )  # fmt: skip
     p.add_argument("--data-dir", default=d.data_dir)
     p.add_argument("--out-dir", default=d.out_dir)

@@ -193,6 +193,27 @@ def preprocess_batch(cfg: Any, batch: Mapping[str, Any], normalize: bool) -> dic
     return batch
 
 
+#: ``fold_in`` tag of the step key that draws :func:`add_obs_noise`'s noise (the loss gets the
+#: step key itself, so a run without noise draws exactly what it drew before the option).
+OBS_NOISE_STREAM = 0x0B5E
+
+
+def add_obs_noise(cfg: Any, batch: Mapping[str, Any], key: jax.Array) -> dict[str, Any]:
+    """``batch`` with Gaussian noise of std ``cfg.obs_noise`` on every vector observation the
+    condition uses (``cfg.vector_keys``: the state and the diagnostic conditions' facts), in the
+    batch's units (after :func:`preprocess_batch`); images, maps, spectrograms, actions and
+    padding masks are untouched. Jittable; returns ``batch`` itself when the std is 0."""
+    std = float(getattr(cfg, "obs_noise", 0.0) or 0.0)
+    if std == 0.0:
+        return batch
+    obs = dict(batch["obs"])
+    keys = jax.random.split(jax.random.fold_in(key, OBS_NOISE_STREAM), len(cfg.vector_keys))
+    for k, name in zip(keys, cfg.vector_keys, strict=True):
+        x = obs[name]
+        obs[name] = x + jnp.asarray(std, x.dtype) * jax.random.normal(k, x.shape, x.dtype)
+    return {**batch, "obs": obs}
+
+
 def make_train_step(
     graphdef: Any,
     tx: optax.GradientTransformation,
@@ -221,6 +242,7 @@ def make_train_step(
         phase: phase name passed to ``model.loss`` (None: not passed).
         phase_start: global step at which this phase's optimizer started.
         normalize: normalize the batch with ``cfg.norm_stats`` inside the step.
+            ``cfg.obs_noise`` (when ``cfg`` is given) is added after it (:func:`add_obs_noise`).
         jit: return the function jitted with ``donate_argnums=(0, 1)``; False returns the plain
             function (to compose with ``vmap`` and ``jit`` yourself).
 
@@ -233,6 +255,8 @@ def make_train_step(
 
     def step(state: TrainState, opt_state, batch, key):
         batch = preprocess_batch(cfg, batch, normalize)
+        if cfg is not None:
+            batch = add_obs_noise(cfg, batch, key)
 
         def loss_of(params):
             # copy=True: fresh Variables in this trace, so BatchNorm may update its stats.

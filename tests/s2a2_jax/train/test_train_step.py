@@ -58,3 +58,56 @@ def test_vqvae_phase_runs_on_its_own_budget():
     assert total == n_vq + 7 and text == f"{total} steps (vqvae {n_vq} + policy 7)"
     # A single-phase policy trains exactly --steps.
     assert run_steps_of(RunConfig(preset="ci", policy="act", steps=7).resolve()) == (7, "7 steps")
+
+
+def test_obs_noise_perturbs_only_the_vector_inputs_at_its_std():
+    """``add_obs_noise``: the state and the diagnostic facts move by noise of the configured std
+    (checked against the sample std), images and actions do not; off returns the batch as is."""
+    import policies
+
+    key = jax.random.key(3)
+    for condition, noisy, still in (
+        ("oracle", ("state", "objects", "truth"), ()),
+        ("s2a2", ("state",), ("rgb", "spatial_map", "spectrogram")),
+    ):
+        cfg = policies.config("act", preset="ci", condition=condition)
+        batch = step_lib.preprocess_batch(cfg, cfg.fake_batch(256, jax.random.key(1)), False)
+        assert step_lib.add_obs_noise(cfg, batch, key) is batch  # obs_noise 0: off
+        out = step_lib.add_obs_noise(cfg.replace(obs_noise=0.3), batch, key)
+        for name in noisy:
+            d = np.asarray(out["obs"][name] - batch["obs"][name]).ravel()
+            assert d.size >= 256 and abs(d.std() / 0.3 - 1) < 0.15, (name, d.std())
+            assert abs(d.mean()) < 0.1
+        for name in still:
+            np.testing.assert_array_equal(out["obs"][name], batch["obs"][name])
+        for name in ("actions", "action_is_pad"):
+            np.testing.assert_array_equal(out[name], batch[name])
+        # the keys draw independent noise per input, and another step key other noise
+        again = step_lib.add_obs_noise(cfg.replace(obs_noise=0.3), batch, jax.random.key(4))
+        assert not np.allclose(again["obs"]["state"], out["obs"]["state"])
+    with pytest.raises(ValueError, match="obs_noise must be a finite std >= 0, got -0.1"):
+        policies.config("act", preset="ci", obs_noise=-0.1)
+
+
+def test_train_step_takes_its_loss_on_the_noisy_batch():
+    """With ``obs_noise`` the step's loss is the model's loss on ``add_obs_noise``'s batch (the
+    same step key), not on the clean one; without it, on the clean batch."""
+    cfg = tiny_config()
+    graphdef, state = step_lib.init_state(cfg, jax.random.key(0))
+    batch = make_batches(cfg, 1)[0]
+    key = jax.random.key(9)
+
+    def loss_on(c, b):
+        model = nnx.merge(graphdef, state.params, state.rest, copy=True)
+        return float(model.loss(step_lib.preprocess_batch(c, b, False), key)[0])
+
+    def step_loss(c):
+        tx = optim.make_optimizer(c, total_steps=10)
+        fn = step_lib.make_train_step(graphdef, tx, cfg=c, jit=False)
+        return float(fn(state, tx.init(state.params), batch, key)[2]["loss"])
+
+    noisy_cfg = cfg.replace(obs_noise=0.5)
+    noisy = step_lib.add_obs_noise(noisy_cfg, step_lib.preprocess_batch(cfg, batch, False), key)
+    assert step_loss(cfg) == pytest.approx(loss_on(cfg, batch), rel=1e-5)
+    assert step_loss(noisy_cfg) == pytest.approx(loss_on(noisy_cfg, noisy), rel=1e-5)
+    assert abs(step_loss(noisy_cfg) - step_loss(cfg)) > 1e-4
