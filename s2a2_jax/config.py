@@ -116,7 +116,12 @@ DEFAULTS: dict[str, Any] = dict(
 
 #: What each run preset changes in :data:`DEFAULTS`.
 PRESETS: dict[str, dict[str, Any]] = {
-    "quick": {},
+    # Measured on the 2-core CPU (docs/learning.md): 12 demonstrations at 64 px and 800 steps
+    # at the preset's lr fit to a held-out loss of 0.86 and succeeded in 0/10; 32 at 32 px and
+    # 5,000 steps at lr x 3 cosine fit to 0.079 and succeeded in 4/10 in 18 minutes.
+    "quick": dict(
+        image_size=32, episodes=24, steps=4000, lr_scale=3.0, lr_schedule="cosine", val_every=500
+    ),
     "ci": dict(
         policy_preset="ci",
         steps=4,
@@ -426,7 +431,9 @@ class RunConfig:
         r = self if self.resolved else self.resolve()
         from envs.action_noise import suffix
 
-        return f"{r.task}_{r.policy}_{r.condition}_s{r.seed}{suffix(r.action_noise)}"
+        obs = r.model.obs_noise or 0.0
+        tail = suffix(r.action_noise) + (f"_obsnoise{obs:g}" if obs > 0 else "")
+        return f"{r.task}_{r.policy}_{r.condition}_s{r.seed}{tail}"
 
     # ---- saved configs ---------------------------------------------------------------------
 
