@@ -248,6 +248,9 @@ class ACTConfig(PolicyConfig):
                 map_hw=(64, 64),
                 spec_hw=(64, 64),
                 optimizer=dataclasses.replace(OPTIMIZER_PRESETS["act"], lr=1e-4, batch_size=16),
+                # Heavier weight on the older predictions than the paper's 0.01: measured
+                # better on the small runs this preset is for (docs/learning.md).
+                temporal_ensemble_coeff=0.1,
             ),
             "ci": dict(
                 small,
