@@ -351,8 +351,7 @@ def _open_or_create(
         return meta
     root.mkdir(parents=True, exist_ok=True)
     meta = new_meta(task, image_size, audio_rate_hz, seed)
-    meta["audio_preroll"] = True
-    meta["expert"] = expert_record()
+    meta["audio_preroll"] = True  # the expert's record: check_expert, before the first episode
     if noise.joint_rad > 0:
         meta["action_noise"] = noise.record()
     return meta
