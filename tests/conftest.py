@@ -1,15 +1,59 @@
-"""Test configuration: CPU only, 64-bit off, a `slow` marker (slow tests still run in CI)."""
+"""Test configuration: CPU only, 64-bit off, a `slow` marker (slow tests still run in CI), one
+persistent compilation cache per test session, and the slow tests scheduled first."""
 
 import os
+import shutil
+import tempfile
+from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
 import pytest  # noqa: E402
 
+#: The session's compilation cache folder; set it to ``off`` to run the suite without one.
+TEST_CACHE_ENV = "S2A2_TEST_COMPILATION_CACHE"
+_OWNED: list[Path] = []
+
+
+def _session_cache_dir() -> Path | None:
+    """A fresh folder per test session, shared by its pytest-xdist workers (they inherit the
+    variable the controlling process sets before it starts them), so a program one test
+    compiled is read back by the others: the end-to-end tests build the same collection,
+    training and evaluation programs, and many tests jit new closures of the same computation,
+    which JAX's in-memory cache does not recognize. The process that made it removes it."""
+    given = os.environ.get(TEST_CACHE_ENV, "").strip()
+    if given.lower() in ("0", "off", "false", "no"):
+        return None
+    if given:
+        return Path(given)
+    folder = Path(tempfile.mkdtemp(prefix="s2a2_test_jax_cache_"))
+    os.environ[TEST_CACHE_ENV] = str(folder)
+    _OWNED.append(folder)
+    return folder
+
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: heavy tests (still run in CI)")
+    folder = _session_cache_dir()
+    if folder is not None:
+        from s2a2_jax import run
+
+        # Before anything compiles; train.main's own call then reuses this folder, not the
+        # user's cache.
+        os.environ[run.CACHE_ENV] = str(folder)
+        run.enable_compilation_cache(folder)
+
+
+def pytest_unconfigure(config):
+    for folder in _OWNED:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first (a stable sort, so every xdist worker collects the same order): the
+    two workers start on the longest ones instead of one finishing them alone at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture(scope="session")
