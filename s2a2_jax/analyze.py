@@ -195,7 +195,7 @@ def run(cfg) -> dict:
         pbase.split(model),
         jax.random.key(30_000 + cfg.seed),
         n_episodes=cfg.eval_episodes,
-        n_steps=cfg.episode_steps,
+        n_steps=cfg.eval_episode_steps,
         record_latents=True,
     )
     title = f"{cfg.task} / {cfg.policy} / {cfg.condition}"

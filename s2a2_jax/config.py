@@ -68,7 +68,7 @@ AFTER_TRAIN: tuple[str, ...] = ("eval", "analyze", "export")
 #: Fields a stage after ``train`` may take from the command line; any other flag must agree with
 #: the run's saved config.
 SAFE_AFTER_TRAIN = frozenset(
-    "stage data_dir out_dir run_name resume overwrite eval_episodes video_episodes "
+    "stage data_dir out_dir run_name resume overwrite eval_episodes eval_steps video_episodes "
     "export_dir setup table sweep".split()
 )
 
@@ -105,6 +105,7 @@ DEFAULTS: dict[str, Any] = dict(
     collect_batch=8,
     eval_every=0,
     eval_episodes=10,
+    eval_steps=0,
     checkpoint_every=1_000,
     keep_checkpoints=3,
     log_every=50,
@@ -131,6 +132,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         image_size=32,
         collect_batch=2,
         eval_episodes=2,
+        # The suite's policies are trained for a few steps and never succeed: their evaluation
+        # episodes check the closed loop, not a success, in a fraction of the collection's 360.
+        eval_steps=60,
         checkpoint_every=2,
         log_every=2,
         video_episodes=1,
@@ -269,6 +273,9 @@ class RunConfig:
     """Evaluate every this many training steps (0: only at the end)."""
     eval_episodes: Annotated[int | None, _flag("eval_episodes", "INT")] = None
     """Episodes evaluated in parallel (the paper evaluates 100)."""
+    eval_steps: Annotated[int | None, _flag("eval_steps", "INT")] = None
+    """Control steps per evaluation episode (0: --episode-steps, the demonstrations' limit);
+    may be given after training, e.g. to give a policy more time than the expert had."""
     checkpoint_every: Annotated[int | None, _flag("checkpoint_every", "INT")] = None
     """Write a checkpoint every this many steps (and always at the end)."""
     keep_checkpoints: Annotated[int | None, _flag("keep_checkpoints", "INT")] = None
@@ -336,7 +343,7 @@ class RunConfig:
                 f"--audio-rate-hz must divide the 30 Hz control rate (1, 2, 3, 5, 6, 10, 15, 30), "
                 f"got {hz}"
             )
-        for name in ("eval_every", "video_episodes", "val_episodes", "val_every"):
+        for name in ("eval_every", "eval_steps", "video_episodes", "val_episodes", "val_every"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0")
         if self.image_size is not None and not 16 <= self.image_size <= MAX_IMAGE_SIZE:
@@ -424,6 +431,12 @@ class RunConfig:
         return {"iterations": r.solver_iterations, "ls_iterations": r.solver_ls_iterations}
 
     @property
+    def eval_episode_steps(self) -> int:
+        """Control steps per evaluation episode: ``eval_steps``, or ``episode_steps`` when 0."""
+        r = self if self.resolved else self.resolve()
+        return r.eval_steps or r.episode_steps
+
+    @property
     def name(self) -> str:
         """The run folder name."""
         if self.run_name:
@@ -502,8 +515,8 @@ class RunConfig:
             raise ValueError(
                 f"the run {saved.name!r} was trained with other settings: "
                 + "; ".join(conflicts)
-                + ". After training only --eval-episodes, --video-episodes, --export-dir, "
-                "--setup, --out-dir and --run-name may be given"
+                + ". After training only --eval-episodes, --eval-steps, --video-episodes, "
+                "--export-dir, --setup, --out-dir and --run-name may be given"
             )
         safe = {
             k: getattr(self, k)

@@ -218,7 +218,9 @@ class _Evaluator:
                 )
             self._fn = ev.compile_rollout(
                 self.pipeline,
-                ev.make_rollout(self.pipeline, self.pcfg, self.cfg.episode_steps, self.n_video),
+                ev.make_rollout(
+                    self.pipeline, self.pcfg, self.cfg.eval_episode_steps, self.n_video
+                ),
             )
         with progress_bar(progress) as bar:
             job = bar.add_task("eval episodes", total=self.cfg.eval_episodes, info="")
@@ -228,7 +230,7 @@ class _Evaluator:
                 (gd, params, rest),
                 key,
                 n_episodes=self.cfg.eval_episodes,
-                n_steps=self.cfg.episode_steps,
+                n_steps=self.cfg.eval_episode_steps,
                 n_video=self.n_video,
                 compiled=self._fn,
                 on_episodes=lambda done, _total: bar.update(job, completed=done),
@@ -390,6 +392,7 @@ def stage_eval(cfg: RunConfig) -> dict:
         "checkpoint_step": int(trained.checkpoint.step),
         "execution": workspace.execution(trained.policy_config),
         "episodes_per_seed": cfg.eval_episodes,
+        "steps_per_episode": cfg.eval_episode_steps,
         "success_rate_per_seed": rates.tolist(),
         "ci95_per_seed": [list(r.ci95) for r in results],
         "outcomes_per_seed": [r.outcomes for r in results],

@@ -129,6 +129,7 @@ def budget_of(cfg) -> dict:
         "image_size",
         "n_seeds",
         "eval_episodes",
+        "eval_steps",
         "audio_rate_hz",
         "seed",
     )

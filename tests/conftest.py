@@ -1,5 +1,5 @@
-"""Test configuration: CPU only, 64-bit off, a `slow` marker (slow tests still run in CI), one
-persistent compilation cache per test session, and the slow tests scheduled first."""
+"""Test configuration: CPU only, 64-bit off, a `slow` marker (slow tests still run in CI) and
+one persistent compilation cache per test session."""
 
 import os
 import shutil
@@ -48,12 +48,6 @@ def pytest_configure(config):
 def pytest_unconfigure(config):
     for folder in _OWNED:
         shutil.rmtree(folder, ignore_errors=True)
-
-
-def pytest_collection_modifyitems(config, items):
-    """The slow tests first (a stable sort, so every xdist worker collects the same order): the
-    two workers start on the longest ones instead of one finishing them alone at the end."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture(scope="session")

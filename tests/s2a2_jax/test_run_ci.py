@@ -21,6 +21,9 @@ def test_ci_preset_end_to_end(tmp_path):
     run = tmp_path / "runs" / "localization_act_s2a2_s0"
     ev = json.loads((run / "eval.json").read_text())
     assert ev["episodes_per_seed"] == 2 and len(ev["episodes"][0]) == 2
+    # The ci preset evaluates 60-step episodes of its 360-step demonstrations' task.
+    assert ev["steps_per_episode"] == 60
+    assert all(1 <= r["steps"] <= 60 for r in ev["episodes"][0]), ev["episodes"][0]
     assert 0.0 <= ev["success_rate_mean"] <= 1.0
     for f in ("loss.png", "eval.mp4", "metrics.jsonl", "summary.json", "run_config.json"):
         assert (run / f).is_file(), f
@@ -41,8 +44,10 @@ def test_ci_preset_end_to_end(tmp_path):
     # the run's own saved config: 32 px, the ci policy, with the episodes given.
     out = tmp_path / "runs"
     args = ["--stage", "eval", "--run-name", run.name, "--out-dir", str(out)]
-    assert train.main(args + ["--eval-episodes", "1", "--video-episodes", "0"]) == 0
+    given = ["--eval-episodes", "1", "--eval-steps", "30", "--video-episodes", "0"]
+    assert train.main(args + given) == 0
     ev = json.loads((run / "eval.json").read_text())
+    assert ev["steps_per_episode"] == 30 and ev["episodes"][0][0]["steps"] <= 30
     assert (ev["task"], ev["policy"], ev["condition"]) == ("localization", "act", "s2a2")
     assert ev["image_size"] == 32 and ev["episodes_per_seed"] == 1 and ev["checkpoint_step"] == 6
     with pytest.raises(SystemExit):
@@ -127,6 +132,9 @@ def test_stages_after_training_read_the_saved_config(tmp_path, capsys):
     # Safe flags override; the same values as the run's are accepted.
     cfg = train.parse(["--stage", "eval", *base, "--eval-episodes", "7", "--task", "li"])
     assert cfg.eval_episodes == 7 and cfg.video_episodes == saved.video_episodes
+    assert cfg.eval_episode_steps == saved.eval_steps == 60
+    cfg = train.parse(["--stage", "eval", *base, "--eval-steps", "0"])
+    assert cfg.eval_episode_steps == saved.episode_steps == 360
     # A flag that contradicts the run names both values.
     with pytest.raises(SystemExit):
         train.parse(["--stage", "eval", *base, "--task", "localization", "--model.horizon", "3"])
