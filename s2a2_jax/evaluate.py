@@ -44,6 +44,9 @@ class EvalResult:
     records: list[dict[str, Any]]
     frames: dict[str, np.ndarray] | None = None
     latents: dict[str, np.ndarray] | None = None
+    trace: dict[str, np.ndarray] | None = None
+    """With ``record_trace``: per episode and control step (N, T, ...) the :data:`TRACE_KEYS`
+    arrays (after each step; an ended episode repeats its last state)."""
 
     @property
     def outcomes(self) -> dict[str, int]:
@@ -93,6 +96,12 @@ def outcome_codes(metrics: dict, target_pos: jax.Array) -> jax.Array:
     return jnp.where(metrics["success"] > 0, 0, code).astype(jnp.int32)
 
 
+#: Per-step arrays of every episode kept by ``record_trace`` (``EvalResult.trace``): the
+#: target object's centre (m), the fingertip centre (m), the executed action (7 joint targets,
+#: 2 finger targets), the measured finger openings (m) and the vector input the policy acted on
+#: (``state`` then the condition's fact vectors, unnormalized; empty for a ``policy_step``).
+TRACE_KEYS = ("target_pos", "ee_pos", "action", "fingers", "vectors")
+
 #: Per-step arrays kept for the video episodes (``EvalResult.frames``, each (n_video, T, ...)).
 VIDEO_KEYS = ("rgb", "spatial_map", "spectrogram", "source_pos", "source_active")
 
@@ -122,7 +131,13 @@ def policy_obs(cfg, obs: dict) -> dict:
 
 
 def make_rollout(
-    pipeline, cfg, n_steps: int, n_video: int = 0, policy_step=None, record_latents: bool = False
+    pipeline,
+    cfg,
+    n_steps: int,
+    n_video: int = 0,
+    policy_step=None,
+    record_latents: bool = False,
+    record_trace: bool = False,
 ):
     """A pure function ``(graphdef, params, rest, keys) -> outputs`` rolling out episodes.
 
@@ -137,6 +152,8 @@ def make_rollout(
             (``model.latents(obs_history, key) -> {"intermediate": (B, D1), "final": (B, D2)}``,
             each averaged over its sequence axis, as the paper's Appendix B defines them) and
             whether the policy re-planned at that step.
+        record_trace: also return, per step and episode, the :data:`TRACE_KEYS` arrays
+            (``frames["trace_<key>"]``, (T, N, ...)): where a failed episode lost its object.
 
     Returns:
         The function; jit it (``graphdef`` static) or call :func:`evaluate`.
@@ -190,8 +207,12 @@ def make_rollout(
         step = pieces(n)[1]
         ps, ws, done, success, t_done = carry
         key = jax.random.fold_in(jax.random.fold_in(keys[0], 1), t)
+        vectors = jnp.zeros((n, 0), jnp.float32)  # the policy's vector input, for the trace
         if policy_step is None:
-            nobs = pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs))
+            pobs = policy_obs(cfg, ps.obs)
+            if record_trace:
+                vectors = pbase.state_vector(cfg, pobs)
+            nobs = pbase.normalize_obs(cfg, pobs)
             ws, a = cfg.exec_step(model, ws, nobs, key)
             a = pbase.unnormalize_actions(cfg, a)
         else:
@@ -236,6 +257,15 @@ def make_rollout(
             frames["latent_final"] = lat["final"]
             frames["replanned"] = replanned
             frames["alive"] = ~(done & ~first)
+        if record_trace:
+            # The environment's own observation (the pipeline's may leave out the EE pose).
+            info, eobs = ps.env.info, getattr(ps.env, "obs", ps.obs)
+            frames["trace_target_pos"] = info["object_pos"][jnp.arange(n), info["target_object"]]
+            ee = eobs.get("ee_pose", jnp.full((n, 3), jnp.nan, jnp.float32))
+            frames["trace_ee_pos"] = ee[:, :3]
+            frames["trace_action"] = a
+            frames["trace_fingers"] = eobs["state"][:, 7:9]
+            frames["trace_vectors"] = vectors
         return (ps, ws, done, success, t_done), frames
 
     def finish(carry, frames):
@@ -328,6 +358,7 @@ def evaluate(
     record_latents: bool = False,
     reset_keys=None,
     on_episodes=None,
+    record_trace: bool = False,
 ) -> EvalResult:
     """Evaluates a policy on ``n_episodes`` environments in parallel.
 
@@ -346,6 +377,8 @@ def evaluate(
             ``fold_in(fold_in(key, i), 0)`` (e.g. to replay the episodes of a dataset).
         record_latents: see :func:`make_rollout`; the result's ``latents`` then holds
             ``intermediate`` (T, N, D1), ``final`` (T, N, D2), ``replanned`` and ``alive`` (T, N).
+        record_trace: see :func:`make_rollout`; the result's ``trace`` then holds the
+            :data:`TRACE_KEYS` arrays (N, T, ...).
         on_episodes: optional ``callback(done, total)`` after each compiled call (one call per
             episode on the CPU, one for all elsewhere), for a progress display.
 
@@ -366,6 +399,7 @@ def evaluate(
             1 if (sequential and n_video) else n_video,
             policy_step,
             record_latents,
+            record_trace,
         ),
     )
     if not sequential:
@@ -413,7 +447,11 @@ def evaluate(
         }
         for i in range(n_episodes)
     ]
-    frames = latents = None
+    frames = latents = trace = None
+    if record_trace:
+        trace = {
+            k_: np.swapaxes(np.asarray(out["frames"]["trace_" + k_]), 0, 1) for k_ in TRACE_KEYS
+        }
     if n_video:
         frames = {k_: np.swapaxes(np.asarray(out["frames"][k_]), 0, 1) for k_ in VIDEO_KEYS}
         frames["sound_id"] = np.asarray(out["sound_id"])[:n_video]
@@ -433,4 +471,5 @@ def evaluate(
         records=records,
         frames=frames,
         latents=latents,
+        trace=trace,
     )

@@ -118,3 +118,37 @@ def test_outcome_codes_rank_success_over_failure_over_error_over_height():
                         [{"outcome": "success"}, {"outcome": "time_limit_resting"}])  # fmt: skip
     assert res.outcomes["time_limit_resting"] == 1 and sum(res.outcomes.values()) == 2
     assert res.summary().endswith("failures: 1 time limit resting")
+
+
+def test_trace_records_every_step_of_every_episode():
+    """``record_trace`` keeps per episode and step the executed action and the target object's
+    position: the last traced position is the rollout's final one, the traced actions are the
+    policy's, and an ended episode's trace holds still."""
+    pipe = _ToyPipeline()
+    n_steps = 50
+
+    def act(obs, t, key):
+        x, goal = obs["state"][:, 0], obs["state"][:, 1]
+        return jnp.stack([jnp.minimum(goal - x, 1.5 - x)] * 9, -1)
+
+    res = ev.evaluate(
+        pipe, None, (None, None, None), jax.random.key(1), n_episodes=5, n_steps=n_steps,
+        policy_step=act, record_trace=True,
+    )  # fmt: skip
+    tr = res.trace
+    assert set(tr) == set(ev.TRACE_KEYS)
+    assert tr["target_pos"].shape == (5, n_steps, 3) and tr["action"].shape == (5, n_steps, 9)
+    assert tr["vectors"].shape == (5, n_steps, 0)  # a policy_step override reads no vectors
+    final = np.asarray([r["target_pos"] for r in res.records])
+    np.testing.assert_allclose(tr["target_pos"][:, -1], final)
+    # The toy's object x is the point; each step moves it by the clipped action.
+    x = tr["target_pos"][:, :, 0]
+    step = np.diff(np.concatenate([np.zeros((5, 1)), x], 1), axis=1)
+    alive = np.arange(n_steps)[None] < res.steps_to_done[:, None]
+    np.testing.assert_allclose(
+        step[alive], np.clip(tr["action"][:, :, 0], 0, 0.03)[alive], atol=1e-6
+    )
+    ended = res.steps_to_done < n_steps
+    assert ended.any()
+    for i in np.nonzero(ended)[0]:
+        assert np.all(x[i, res.steps_to_done[i] - 1 :] == x[i, -1])
