@@ -1,0 +1,73 @@
+"""The closed-loop probe's reading of a trajectory: where a failed episode lost its object."""
+
+import numpy as np
+
+from benchmarks import probe_closed_loop as probe
+from envs import scene
+
+REST_Z = scene.TABLE_Z_M + scene.OBJECT_HALF_SIZE_M
+T = 60
+
+
+def _episode(lift_at=None, rise=0.085, open_at=None, fall_at=None, end_xy=(5.0, 5.1)):
+    """A target that rests at (5.0, 5.0), rises by ``rise`` from ``lift_at``, moves in a
+    straight line to ``end_xy`` and, from ``fall_at``, lies on the table where it is; the finger
+    targets are shut from the lift on and open from ``open_at``."""
+    pos = np.tile([5.0, 5.0, REST_Z], (T, 1)).astype(np.float32)
+    act = np.zeros((T, 9), np.float32)
+    act[:, 7:9] = scene.FINGER_MAX_M
+    if lift_at is not None:
+        act[lift_at:, 7:9] = 0.0
+        for t in range(lift_at, T):
+            f = min(1.0, (t - lift_at) / 20)
+            pos[t] = [5.0 + f * (end_xy[0] - 5.0), 5.0 + f * (end_xy[1] - 5.0), REST_Z + rise]
+        if fall_at is not None:
+            pos[fall_at:, 2] = REST_Z
+            pos[fall_at:, :2] = pos[fall_at - 1, :2]
+    if open_at is not None:
+        act[open_at:, 7:9] = scene.FINGER_MAX_M
+    fingers = np.minimum(act[:, 7:9], scene.FINGER_MAX_M) + 0.0
+    return pos, act, fingers
+
+
+def test_carry_summary_and_failure_kinds_tell_the_phases_apart():
+    box_b = scene.BOX_CENTERS_XY_M["box_b"]
+    eps = [
+        _episode(lift_at=10, end_xy=box_b),  # a success (its record says so)
+        _episode(),  # never lifted
+        _episode(lift_at=10, open_at=30, fall_at=32),  # let go on the way
+        _episode(lift_at=10, rise=0.035, fall_at=13),  # slipped out right after the lift
+        _episode(lift_at=10, end_xy=box_b),  # held above box B, its sound's box
+        _episode(lift_at=10, end_xy=scene.BOX_CENTERS_XY_M["box_a"]),  # above the other box
+    ]
+    trace = {
+        "target_pos": np.stack([e[0] for e in eps]),
+        "action": np.stack([e[1] for e in eps]),
+        "fingers": np.stack([e[2] for e in eps]),
+    }
+    records = [
+        {"success": i == 0, "outcome": "success" if i == 0 else o, "sound_id": 1,
+         "target_pos": trace["target_pos"][i, -1].tolist()}
+        for i, o in enumerate(["success", "time_limit_resting", "time_limit_resting",
+                               "time_limit_resting", "time_limit_lifted", "time_limit_lifted"])
+    ]  # fmt: skip
+    carry = probe.carry_summary(trace, records)["episodes"]
+    assert carry[1]["max_rise_m"] < 0.01 and "lift_step" not in carry[1]
+    assert carry[2]["lift_step"] == 10 and carry[2]["fell_step"] == 32
+    assert carry[2]["finger_cmd_before_fall_m"] == np.float32(scene.FINGER_MAX_M)
+    assert carry[2]["rise_before_fall_m"] > 0.08
+    assert carry[3]["fell_step"] == 13 and carry[3]["rise_before_fall_m"] < 0.04
+    # Held shut all the way: the largest finger target outside the boxes is the shut one.
+    assert carry[4]["fell_step"] is None and carry[4]["finger_cmd_max_carry_m"] == 0.0
+    kinds = probe.failure_kinds({"episodes": carry}, records)
+    assert kinds == {
+        "never lifted": 1, "slipped at the lift": 1, "opened mid-carry": 1,
+        "held above its box": 1, "held above the other box": 1, "other": 0,
+    }  # fmt: skip
+
+
+def test_variants_refuse_unknown_names():
+    import pytest
+
+    with pytest.raises(ValueError, match="unknown variant 'x'"):
+        probe.variant_config(object(), "x")
