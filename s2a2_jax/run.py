@@ -237,19 +237,33 @@ class _Evaluator:
             )
 
 
+#: On the CPU, evaluations of fewer control steps than this in all (episodes x steps per
+#: episode) run one jitted control step per call, with the physics substeps as a scan (as the
+#: CPU's collection does); longer ones run the scanned rollout with the substeps unrolled.
+#: Measured on the 2-core CPU (ci preset, localization, 32 px cameras and audio): the stepwise
+#: form compiles in about 33 s and runs 23.5 ms per step, the scanned one about 88 s and 2 ms,
+#: so 2 episodes of 60 steps take 34 s against 89 s and the two break even near 2,500 steps
+#: (the quick preset's 10 episodes of 360 steps stay scanned).
+CPU_STEPWISE_MAX_STEPS = 2_000
+
+
 def eval_pipeline(cfg: RunConfig):
     """The pipeline of the closed-loop evaluation: :func:`workspace.make_pipeline`'s, except that
-    a vector-only diagnostic condition (``oracle*``, not in the paper) renders no camera and, on
-    the CPU, keeps the physics substeps as a scan (``evaluate`` then runs one jitted control
-    step per call, which compiles in a fraction of the scanned rollout's time)."""
+    on the CPU a short evaluation (:data:`CPU_STEPWISE_MAX_STEPS`) and every vector-only
+    diagnostic condition (``oracle*``, not in the paper) keep the physics substeps as a scan
+    (``evaluate`` then runs one jitted control step per call, which compiles in a fraction of
+    the scanned rollout's time), and that a diagnostic condition renders no camera."""
     import jax
 
     from s2a2_jax import vocab
 
     pipe = workspace.make_pipeline(cfg)
-    if cfg.condition not in vocab.DIAGNOSTIC_CONDITIONS:
-        return pipe
-    return pipe.with_obs_config(render=False, unroll_physics=jax.default_backend() != "cpu")
+    diagnostic = cfg.condition in vocab.DIAGNOSTIC_CONDITIONS
+    changes = {"render": False} if diagnostic else {}
+    short = cfg.eval_episodes * cfg.eval_episode_steps < CPU_STEPWISE_MAX_STEPS
+    if jax.default_backend() == "cpu" and (diagnostic or short):
+        changes["unroll_physics"] = False
+    return pipe.with_obs_config(**changes) if changes else pipe
 
 
 def run_steps_of(cfg: RunConfig) -> tuple[int, str]:

@@ -41,13 +41,15 @@ def test_ci_preset_end_to_end(tmp_path):
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert max(steps) == 6
     # Evaluating by run name alone (the quick preset's defaults: 64 px, the quick policy) runs
-    # the run's own saved config: 32 px, the ci policy, with the episodes given.
+    # the run's own saved config: 32 px, the ci policy, with the episodes given. (The
+    # episodes' length and video count stay the first evaluation's, so its compiled rollout
+    # is reused from the compilation cache; other --eval-steps are read by the config test.)
     out = tmp_path / "runs"
     args = ["--stage", "eval", "--run-name", run.name, "--out-dir", str(out)]
-    given = ["--eval-episodes", "1", "--eval-steps", "30", "--video-episodes", "0"]
+    given = ["--eval-episodes", "1"]
     assert train.main(args + given) == 0
     ev = json.loads((run / "eval.json").read_text())
-    assert ev["steps_per_episode"] == 30 and ev["episodes"][0][0]["steps"] <= 30
+    assert ev["steps_per_episode"] == 60 and ev["episodes"][0][0]["steps"] <= 60
     assert (ev["task"], ev["policy"], ev["condition"]) == ("localization", "act", "s2a2")
     assert ev["image_size"] == 32 and ev["episodes_per_seed"] == 1 and ev["checkpoint_step"] == 6
     with pytest.raises(SystemExit):
