@@ -4,6 +4,7 @@ trained through the real stages and checked against its own demonstrations by
 (docs/learning.md).
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -11,8 +12,11 @@ import pytest
 
 from s2a2_jax import ladder
 
-#: Training steps of the small closed-loop test.
+#: Training steps and batch of the small closed-loop test (the ladder trains at batch 32; at 16
+#: the open-loop joint error over the first 7 positions measured 0.0046 rad against the bound's
+#: 0.0060, half of copying the state, in 64% of the batch-32 training time; at batch 8, 0.0058).
 STEPS = 3000
+BATCH = 16
 
 
 def test_ladder_config_refuses_paper_conditions():
@@ -54,6 +58,7 @@ def test_trained_oracle_policy_matches_its_own_demonstrations(tmp_path):
         out_dir=str(tmp_path / "runs"),
     )
     cfg = ladder.run_config(lc, "localization", "act", "oracle")
+    cfg = dataclasses.replace(cfg, batch_size=BATCH)
     run.stage_collect(cfg)
     run.stage_train(cfg)
     run_dir = tmp_path / "runs" / "localization_act_oracle_s0"
