@@ -65,10 +65,23 @@ def variant_config(pcfg, name: str):
     raise ValueError(f"unknown variant {name!r}: asis, snap, k<coeff>, q<n> (ACT)")
 
 
+#: :func:`carry_summary`'s arrival above a box: the lifted target within this of its centre (m).
+ARRIVAL_M = 0.02
+#: A finger target above this (m) counts as opening (the squeezed cube holds them at 0.02).
+OPEN_CMD_M = 0.01
+#: Steps from the arrival over which the finger targets and vector inputs are summarized.
+AFTER_ARRIVAL_STEPS = 40
+
+
 def carry_summary(trace: dict, records: list[dict]) -> dict:
     """Per episode: the target's highest rise above its resting height, whether it fell back
     to the table away from the boxes after a lift, and the largest finger target executed while
-    it was lifted and outside every box's footprint (an opening there drops it)."""
+    it was lifted and outside every box's footprint (an opening there drops it). Past the lift,
+    its arrival above a box (the first lifted step with the target within :data:`ARRIVAL_M` of
+    a box's centre in x, y), the steps from there to the first finger target above
+    :data:`OPEN_CMD_M` (None: never opened), the largest finger target and, where the trace
+    has them, the mean vector inputs over the :data:`AFTER_ARRIVAL_STEPS` steps from the
+    arrival. ``arrivals`` counts the episodes that arrived and opened."""
     from envs import scene
 
     rest_z = scene.TABLE_Z_M + scene.OBJECT_HALF_SIZE_M
@@ -78,6 +91,9 @@ def carry_summary(trace: dict, records: list[dict]) -> dict:
     lifted = rise > 0.03
     d_box = np.abs(pos[:, :, None, :2] - boxes[None, None]).max(-1).min(-1)  # (N, T)
     outside = d_box > scene.BOX_INNER_HALF_M
+    d_centre = np.linalg.norm(pos[:, :, None, :2] - boxes[None, None], axis=-1).min(-1)
+    vectors = trace.get("vectors")
+    steps = np.arange(rise.shape[1])
     out = []
     for i, r in enumerate(records):
         li = np.nonzero(lifted[i])[0]
@@ -95,8 +111,25 @@ def carry_summary(trace: dict, records: list[dict]) -> dict:
                 e["rise_before_fall_m"] = float(rise[i, max(t0, tf - 5) : tf].max())
                 e["finger_cmd_before_fall_m"] = float(act[i, max(t0, tf - 10) : tf, 7:9].max())
                 e["fingers_before_fall_m"] = float(trace["fingers"][i, max(t0, tf - 3) : tf].mean())
+            arrived = np.nonzero(lifted[i] & (d_centre[i] < ARRIVAL_M) & (steps > t0))[0]
+            e["arrival_step"] = int(arrived[0]) if len(arrived) else None
+            if len(arrived):
+                ta = int(arrived[0])
+                after = slice(ta, ta + AFTER_ARRIVAL_STEPS)
+                e["finger_cmd_max_after_arrival_m"] = float(act[i, after, 7:9].max())
+                opened = np.nonzero(act[i, ta:, 7:9].max(-1) > OPEN_CMD_M)[0]
+                e["open_delay_steps"] = int(opened[0]) if len(opened) else None
+                if vectors is not None and np.shape(vectors)[-1]:
+                    e["vector_after_arrival"] = [float(v) for v in vectors[i, after].mean(0)]
         out.append(e)
-    return {"episodes": out}
+    arr = [e for e in out if e.get("arrival_step") is not None]
+    delays = [e["open_delay_steps"] for e in arr if e["open_delay_steps"] is not None]
+    arrivals = {
+        "arrived": len(arr),
+        "opened": len(delays),
+        "median_open_delay_steps": float(np.median(delays)) if delays else None,
+    }
+    return {"episodes": out, "arrivals": arrivals}
 
 
 #: :func:`failure_kinds` names, in the order of an episode's phases.
@@ -183,7 +216,10 @@ def main(argv=None) -> None:
         summary["failure_kinds"] = failure_kinds(summary["carry"], res.records)
         workspace.write_json(path, summary)
         kinds = ", ".join(f"{v} {k}" for k, v in summary["failure_kinds"].items() if v)
-        print(f"{name}: {res.summary()} ({dt:.0f} s); {kinds}", flush=True)
+        a = summary["carry"]["arrivals"]
+        print(f"{name}: {res.summary()} ({dt:.0f} s); {kinds}; above a box {a['arrived']}, "
+              f"opened there {a['opened']} (median {a['median_open_delay_steps']} steps "
+              f"after arriving)", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -39,19 +39,24 @@ def test_carry_summary_and_failure_kinds_tell_the_phases_apart():
         _episode(lift_at=10, rise=0.035, fall_at=13),  # slipped out right after the lift
         _episode(lift_at=10, end_xy=box_b),  # held above box B, its sound's box
         _episode(lift_at=10, end_xy=scene.BOX_CENTERS_XY_M["box_a"]),  # above the other box
+        _episode(lift_at=10, end_xy=box_b, open_at=40),  # a success that opened above box B
     ]
     trace = {
         "target_pos": np.stack([e[0] for e in eps]),
         "action": np.stack([e[1] for e in eps]),
         "fingers": np.stack([e[2] for e in eps]),
+        # state then facts: here a ramp per episode, to read its mean after the arrival
+        "vectors": np.broadcast_to(np.arange(T, dtype=np.float32)[None, :, None], (7, T, 2)),
     }
     records = [
-        {"success": i == 0, "outcome": "success" if i == 0 else o, "sound_id": 1,
+        {"success": o == "success", "outcome": o, "sound_id": 1,
          "target_pos": trace["target_pos"][i, -1].tolist()}
         for i, o in enumerate(["success", "time_limit_resting", "time_limit_resting",
-                               "time_limit_resting", "time_limit_lifted", "time_limit_lifted"])
+                               "time_limit_resting", "time_limit_lifted", "time_limit_lifted",
+                               "success"])
     ]  # fmt: skip
-    carry = probe.carry_summary(trace, records)["episodes"]
+    summary = probe.carry_summary(trace, records)
+    carry = summary["episodes"]
     assert carry[1]["max_rise_m"] < 0.01 and "lift_step" not in carry[1]
     assert carry[2]["lift_step"] == 10 and carry[2]["fell_step"] == 32
     assert carry[2]["finger_cmd_before_fall_m"] == np.float32(scene.FINGER_MAX_M)
@@ -59,6 +64,20 @@ def test_carry_summary_and_failure_kinds_tell_the_phases_apart():
     assert carry[3]["fell_step"] == 13 and carry[3]["rise_before_fall_m"] < 0.04
     # Held shut all the way: the largest finger target outside the boxes is the shut one.
     assert carry[4]["fell_step"] is None and carry[4]["finger_cmd_max_carry_m"] == 0.0
+    # The arrival: the straight 0.36 m line to box B's centre comes within 2 cm of it once
+    # 0.34 m of it is done, 0.34 / 0.36 * 20 = 18.9 -> 19 steps after the lift (box A is as
+    # far from the start); the episodes that never reach a box (1-3) have none.
+    ramp_to = 10 + int(np.ceil((0.36 - probe.ARRIVAL_M) / 0.36 * 20))
+    for i in (0, 4, 5, 6):
+        assert carry[i]["arrival_step"] == ramp_to, carry[i]
+    assert carry[2]["arrival_step"] is None and carry[3]["arrival_step"] is None
+    assert "arrival_step" not in carry[1]
+    assert carry[4]["open_delay_steps"] is None and carry[4]["finger_cmd_max_after_arrival_m"] == 0
+    assert carry[6]["open_delay_steps"] == 40 - ramp_to
+    assert carry[6]["finger_cmd_max_after_arrival_m"] == np.float32(scene.FINGER_MAX_M)
+    window = np.arange(ramp_to, min(T, ramp_to + probe.AFTER_ARRIVAL_STEPS))
+    assert carry[4]["vector_after_arrival"] == [float(window.mean())] * 2
+    assert summary["arrivals"] == {"arrived": 4, "opened": 1, "median_open_delay_steps": 11.0}
     kinds = probe.failure_kinds({"episodes": carry}, records)
     assert kinds == {
         "never lifted": 1, "slipped at the lift": 1, "opened mid-carry": 1,
