@@ -103,7 +103,7 @@ def carry_summary(trace: dict, records: list[dict]) -> dict:
             carry = lifted[i] & outside[i]
             e["lift_step"] = t0
             e["finger_cmd_max_carry_m"] = float(act[i, carry, 7:9].max()) if carry.any() else None
-            fell = np.nonzero((~lifted[i]) & (np.arange(rise.shape[1]) > t0) & outside[i])[0]
+            fell = np.nonzero((~lifted[i]) & (steps > t0) & outside[i])[0]
             e["fell_step"] = int(fell[0]) if len(fell) else None
             if len(fell):
                 tf = int(fell[0])
