@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -132,6 +133,115 @@ def carry_summary(trace: dict, records: list[dict]) -> dict:
     return {"episodes": out, "arrivals": arrivals}
 
 
+#: Observation keys a vector-only (``oracle*``) condition may have.
+VECTOR_KEYS_OK = ("state", "objects", "truth", "heard")
+#: :func:`hold_counterfactual`: the held state is read this many steps after the arrival.
+HOLD_AFTER_STEPS = 10
+#: ... and compared with the demonstrations' inputs this many steps before their opening.
+RELEASE_LEAD_STEPS = 3
+
+
+def release_step(actions: np.ndarray) -> int | None:
+    """The first control step of a demonstration's opening above the box: the first finger
+    target above :data:`OPEN_CMD_M` after the first one below half of it (the grasp), None
+    where it never closes or never opens again."""
+    f = np.asarray(actions)[:, 7]
+    shut = np.nonzero(f < 0.5 * OPEN_CMD_M)[0]
+    if not len(shut):
+        return None
+    opened = np.nonzero(f[shut[0] :] > OPEN_CMD_M)[0]
+    return int(shut[0] + opened[0]) if len(opened) else None
+
+
+def vector_layout(vector_keys, width: int) -> dict[str, slice]:
+    """Where each of a policy's vector keys lies in its concatenated input of ``width``:
+    ``state`` first, then the facts (:data:`policies.base.VECTOR_DIMS` wide each); the facts'
+    parts named ``key[a:b]`` for ``heard`` (its peak and its band energies)."""
+    from policies.base import VECTOR_DIMS
+
+    facts = [k for k in vector_keys if k != "state"]
+    d_state = width - sum(VECTOR_DIMS[k] for k in facts)
+    if d_state <= 0:
+        raise ValueError(f"vector width {width} too small for the facts {facts}")
+    out, at = {"state": slice(0, d_state)}, d_state
+    for k in facts:
+        out[k] = slice(at, at + VECTOR_DIMS[k])
+        if k == "heard":
+            out["heard[peak]"] = slice(at, at + 2)
+            out["heard[bands]"] = slice(at + 2, at + VECTOR_DIMS[k])
+        at += VECTOR_DIMS[k]
+    return out
+
+
+def hold_counterfactual(
+    chunk_fn, layout: dict, trace: dict, records: list, carry: dict, demos: list[dict]
+) -> dict:
+    """Which input withholds the opening at a hold: for every episode that arrived above a
+    box, the policy's chunk predicted from its own input :data:`HOLD_AFTER_STEPS` after the
+    arrival, then with one part of that input (a key of ``layout``, or all of it) replaced by
+    the same part of the nearest demonstration of the same sound (nearest in the state),
+    :data:`RELEASE_LEAD_STEPS` before that demonstration's opening, whose chunk opens.
+
+    ``chunk_fn``: ``(N, width)`` unnormalized inputs -> ``(N, H, action_dim)`` unnormalized
+    actions. ``demos``: per demonstration ``{"vectors": (T, width), "action": (T, A),
+    "sound_id": int}``. Returns per variant (``traced``, ``demo``, ``<key> from demo``) the
+    share of chunks that open (a finger target above :data:`OPEN_CMD_M`), the median of their
+    largest finger target and the median chunk step of the opening."""
+    ref = []
+    for d in demos:
+        r = release_step(d["action"])
+        if r is not None and r >= RELEASE_LEAD_STEPS:
+            ref.append((d["sound_id"], d["vectors"][r - RELEASE_LEAD_STEPS]))
+    if not ref:
+        raise ValueError("no demonstration opens after its grasp: no hold to compare with")
+    vec = np.asarray(trace["vectors"])
+    st = layout["state"]
+    held, alike = [], []
+    for e in carry["episodes"]:
+        ta = e.get("arrival_step")
+        if ta is None:
+            continue
+        t = min(ta + HOLD_AFTER_STEPS, vec.shape[1] - 1)
+        v = vec[e["episode"], t]
+        sound = records[e["episode"]].get("sound_id")
+        pool = [w for s, w in ref if s == sound] or [w for _, w in ref]
+        near = min(pool, key=lambda w: float(np.linalg.norm(w[st] - v[st])))
+        held.append(v)
+        alike.append(near)
+    if not held:
+        return {"episodes": 0, "variants": {}}
+    held, alike = np.stack(held), np.stack(alike)
+    inputs = {"traced": held, "demo": alike}
+    for name, sl in layout.items():
+        x = held.copy()
+        x[:, sl] = alike[:, sl]
+        inputs[f"{name} from demo"] = x
+    out = {}
+    for name, x in inputs.items():
+        fingers = np.asarray(chunk_fn(x))[..., 7]  # (n, H)
+        opens = fingers > OPEN_CMD_M
+        first = [int(np.argmax(o)) for o in opens if o.any()]
+        out[name] = {
+            "opens": float(opens.any(-1).mean()),
+            "median_max_finger_m": float(np.median(fingers.max(-1))),
+            "median_open_chunk_step": float(np.median(first)) if first else None,
+        }
+    return {"episodes": len(held), "hold_after_steps": HOLD_AFTER_STEPS,
+            "release_lead_steps": RELEASE_LEAD_STEPS, "variants": out}  # fmt: skip
+
+
+def demo_vectors(dataset, vector_keys, limit: int | None = None) -> list[dict]:
+    """The demonstrations' vector inputs as :func:`hold_counterfactual` takes them, read from
+    the stored fields alone (no images decoded)."""
+    out = []
+    for i in range(len(dataset) if limit is None else min(limit, len(dataset))):
+        a = dataset.stored(i)
+        vec = np.concatenate([np.asarray(a[k], np.float32) for k in vector_keys], axis=-1)
+        sound = int(np.argmax(np.asarray(a["truth"])[0, 2:4])) if "truth" in a else None
+        out.append({"vectors": vec, "action": np.asarray(a["action"]), "sound_id": sound})
+    return out
+
+
 #: :func:`failure_kinds` names, in the order of an episode's phases.
 FAILURE_KINDS = (
     "never lifted", "slipped at the lift", "opened mid-carry", "held above its box",
@@ -171,6 +281,18 @@ def main(argv=None) -> None:
     ap.add_argument("out", type=Path)
     ap.add_argument("--variants", nargs="+", default=["asis", "snap"])
     ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument(
+        "--hold", action="store_true",
+        help="vector-only conditions: which input withholds the opening above the box "
+        "(hold_counterfactual; OUT/hold_<variant>.json)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--hold-demos",
+        type=int,
+        default=None,
+        metavar="N",
+        help="compare with the first N demonstrations only (default: all)",
+    )
     args = ap.parse_args(argv)
 
     import jax
@@ -188,6 +310,8 @@ def main(argv=None) -> None:
         path = args.out / f"probe_{name}.json"
         if path.exists():
             print(f"{name}: done already")
+            if args.hold and not (args.out / f"hold_{name}.json").exists():
+                _hold(args, cfg, trained, name)
             continue
         pcfg = variant_config(trained.policy_config, name)
         t0 = time.perf_counter()
@@ -220,6 +344,43 @@ def main(argv=None) -> None:
         print(f"{name}: {res.summary()} ({dt:.0f} s); {kinds}; above a box {a['arrived']}, "
               f"opened there {a['opened']} (median {a['median_open_delay_steps']} steps "
               f"after arriving)", flush=True)  # fmt: skip
+        if args.hold:
+            _hold(args, cfg, trained, name)
+
+
+def _hold(args, cfg, trained, name: str) -> None:
+    """:func:`hold_counterfactual` on variant ``name``'s trace, written to
+    ``OUT/hold_<name>.json`` and printed."""
+    import jax.numpy as jnp
+
+    from s2a2_jax import data, workspace
+    from s2a2_jax.diagnose import chunk_predictor
+
+    pcfg = trained.policy_config
+    if pcfg.vector_keys == ("state",) or any(k not in VECTOR_KEYS_OK for k in pcfg.obs_keys):
+        print(f"hold: {cfg.condition} is not a vector-only condition; skipped")
+        return
+    summary = json.loads((args.out / f"probe_{name}.json").read_text())
+    with np.load(args.out / f"trace_{name}.npz") as z:
+        trace = {k: z[k] for k in z.files}
+    layout = vector_layout(pcfg.vector_keys, trace["vectors"].shape[-1])
+    predict = chunk_predictor(trained)
+
+    def chunk_fn(x):
+        obs = {k: jnp.asarray(x[:, layout[k]]) for k in pcfg.vector_keys}
+        return predict(obs)
+
+    ds = data.Dataset(workspace.dataset_root(cfg))
+    demos = demo_vectors(ds, pcfg.vector_keys, limit=args.hold_demos)
+    rep = hold_counterfactual(chunk_fn, layout, trace, summary["records"], summary["carry"], demos)
+    workspace.write_json(args.out / f"hold_{name}.json", {"run": args.run_dir.name, **rep})
+    print(f"hold ({name}, {rep['episodes']} episodes above a box, input {HOLD_AFTER_STEPS} steps "
+          f"after arriving; parts from the nearest same-sound demonstration "
+          f"{RELEASE_LEAD_STEPS} steps before its opening):")  # fmt: skip
+    for v, r in rep["variants"].items():
+        print(f"  {v:>22}: chunk opens {r['opens']:.0%}, largest finger target "
+              f"{r['median_max_finger_m']:.4f} m, opening at chunk step "
+              f"{r['median_open_chunk_step']}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -189,12 +189,8 @@ def swap_sensitivity(cfg, positions, key: str, i: int, j: int, every: int = 5) -
     ``err_swapped_rad`` (the same against the demonstration's actions from ``t`` on; steps past
     its end are left out).
     """
-    import jax
-    import jax.numpy as jnp
-
     from policies import base as pbase
     from s2a2_jax import data, workspace
-    from s2a2_jax.evaluate import policy_obs
 
     trained = workspace.load_trained(cfg)
     pcfg = trained.policy_config
@@ -204,6 +200,22 @@ def swap_sensitivity(cfg, positions, key: str, i: int, j: int, every: int = 5) -
     width = pbase.VECTOR_DIMS[key]
     if not (0 <= i < width and 0 <= j < width):
         raise ValueError(f"--swap entries {i}, {j} must lie in [0, {width}) for {key!r}")
+    chunk = chunk_predictor(trained)
+    ds = data.Dataset(workspace.dataset_root(cfg))
+    return [_swap_episode(ds.episode(p), int(p), chunk, pcfg, key, i, j, every) for p in positions]
+
+
+def chunk_predictor(trained):
+    """A jitted ``obs -> chunk``: a trained run's action chunks (N, H, action_dim), in world
+    units, predicted from a batch of pipeline observations (N, ...) by the checkpoint's model
+    with key 0 (ACT: z = 0), as seen after a still history of ``n_obs_steps`` such frames."""
+    import jax
+    import jax.numpy as jnp
+
+    from policies import base as pbase
+    from s2a2_jax.evaluate import policy_obs
+
+    pcfg = trained.policy_config
     model = trained.model(0)
     hist = getattr(pcfg, "n_obs_steps", 1)
 
@@ -213,8 +225,7 @@ def swap_sensitivity(cfg, positions, key: str, i: int, j: int, every: int = 5) -
         o = {k: jnp.repeat(v[:, None], hist, axis=1) for k, v in o.items()}  # a still history
         return pbase.unnormalize_actions(pcfg, model.sample_actions(o, jax.random.key(0)))
 
-    ds = data.Dataset(workspace.dataset_root(cfg))
-    return [_swap_episode(ds.episode(p), int(p), chunk, pcfg, key, i, j, every) for p in positions]
+    return chunk
 
 
 def _swap_episode(ep, position, chunk, pcfg, key, i, j, every) -> dict:

@@ -102,6 +102,11 @@ class LadderConfig:
         ):
             for v in values:
                 vocab.check_choice(kind, v, valid)
+        for name in ("episodes", "eval_episodes", "episode_steps", "image_size", "replay_episodes"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(f"{flag} must be an integer >= 1, got {v!r}")
         if not (np.isfinite(self.obs_noise) and self.obs_noise >= 0):
             raise ValueError(f"obs_noise must be a finite std >= 0, got {self.obs_noise}")
 

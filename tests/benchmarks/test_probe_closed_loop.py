@@ -90,3 +90,68 @@ def test_variants_refuse_unknown_names():
 
     with pytest.raises(ValueError, match="unknown variant 'x'"):
         probe.variant_config(object(), "x")
+
+
+def test_release_step_is_the_opening_after_the_grasp():
+    act = np.zeros((30, 9), np.float32)
+    act[:, 7] = scene.FINGER_MAX_M  # open at the start, as an episode begins
+    act[8:20, 7] = 0.0  # the grasp
+    assert probe.release_step(act) == 20
+    act[20:, 7] = 0.004  # never past the opening threshold again
+    assert probe.release_step(act) is None
+    assert probe.release_step(np.full((5, 9), 0.03, np.float32)) is None  # never closed
+
+
+def test_hold_counterfactual_names_the_input_that_withholds_the_opening():
+    """A policy that opens only where its band energies read high: the held episodes' own
+    inputs (low bands) never open; taking the bands, or the whole heard vector, or everything
+    from the demonstration opens; the state, the objects or the peak alone do not."""
+    layout = probe.vector_layout(("state", "objects", "heard"), 3 + 10 + 6)
+    assert layout["heard[bands]"] == slice(15, 19) and layout["state"] == slice(0, 3)
+    bands = layout["heard[bands]"]
+
+    def chunk_fn(x):
+        open_ = x[:, bands].mean(-1) > 0.5
+        f = np.where(open_[:, None] & (np.arange(20)[None] >= 4), 0.03, 0.001)
+        a = np.zeros((len(x), 20, 9), np.float32)
+        a[..., 7] = f
+        return a
+
+    t_len, width = 60, 19
+    demo_act = np.zeros((t_len, 9), np.float32)
+    demo_act[:, 7] = 0.03
+    demo_act[10:40, 7] = 0.0  # grasped at 10, opened at 40
+    demos = []
+    for sound in (0, 1):
+        v = np.zeros((t_len, width), np.float32)
+        v[:, bands] = 0.9 if sound == 1 else 0.1  # only sound B's demonstration reads high
+        v[:, 0] = np.arange(t_len)  # a state that tells the steps apart
+        demos.append({"vectors": v, "action": demo_act, "sound_id": sound})
+    trace = {"vectors": np.zeros((3, t_len, width), np.float32)}
+    trace["vectors"][:, :, 0] = 37.0
+    carry = {
+        "episodes": [
+            {"episode": 0, "arrival_step": 20},
+            {"episode": 1, "arrival_step": None},  # never arrived: left out
+            {"episode": 2, "arrival_step": 25},
+        ]
+    }
+    records = [{"sound_id": 1}] * 3
+    rep = probe.hold_counterfactual(chunk_fn, layout, trace, records, carry, demos)
+    v = rep["variants"]
+    assert rep["episodes"] == 2
+    assert v["traced"]["opens"] == 0.0 and v["traced"]["median_open_chunk_step"] is None
+    for name in ("demo", "heard from demo", "heard[bands] from demo"):
+        assert v[name]["opens"] == 1.0 and v[name]["median_open_chunk_step"] == 4.0, name
+        assert v[name]["median_max_finger_m"] == np.float32(0.03)
+    for name in ("state from demo", "objects from demo", "heard[peak] from demo"):
+        assert v[name]["opens"] == 0.0, name
+    # The same holds compared with sound A's demonstration (low bands) find nothing to swap.
+    rep_a = probe.hold_counterfactual(chunk_fn, layout, trace, [{"sound_id": 0}] * 3, carry, demos)
+    assert rep_a["variants"]["demo"]["opens"] == 0.0
+    import pytest
+
+    with pytest.raises(ValueError, match="no demonstration opens"):
+        probe.hold_counterfactual(chunk_fn, layout, trace, records, carry, demos[:0])
+    with pytest.raises(ValueError, match="too small"):
+        probe.vector_layout(("state", "objects", "heard"), 16)

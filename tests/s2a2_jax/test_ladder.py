@@ -24,6 +24,8 @@ def test_ladder_config_refuses_paper_conditions():
         ladder.LadderConfig(conditions=("oracel",))
     with pytest.raises(ValueError, match="unknown condition 's2a2'"):
         ladder.LadderConfig(conditions=("s2a2",))
+    with pytest.raises(ValueError, match="--replay-episodes must be an integer >= 1, got 0"):
+        ladder.LadderConfig(replay_episodes=0)
 
 
 def test_ladder_passes_its_budget_to_the_run():
