@@ -2,7 +2,7 @@
 under several execution rules, every episode's trajectory kept.
 
     python benchmarks/probe_closed_loop.py RUN_DIR OUT [--variants asis snap k0.3 ...]
-        [--episodes 100]
+        [--episodes 100] [--hold [--hold-demos N]]
 
 For each variant not already in ``OUT`` it evaluates the run's latest checkpoint on the run's
 fresh evaluation scenes (the key of ``--stage eval``) with ``record_trace`` on and writes
@@ -14,6 +14,11 @@ Variants: ``asis`` (the checkpoint's execution rule); ``snap`` (each finger targ
 fully open or shut at the midpoint of its range, the rest as trained); ``k<coeff>`` (ACT's
 temporal ensembling with that coefficient); ``q<n>`` (no ensembling: execute ``n`` actions of
 each chunk).
+
+``--hold`` (vector-only ``oracle*`` conditions): for each variant, :func:`hold_counterfactual`
+on its trace, ``OUT/hold_<variant>.json``: at every episode's hold above a box, whether the
+chunk predicted from its own input opens, and whether it does with one part of the input taken
+from the nearest demonstration of the same sound just before its opening.
 """
 
 from __future__ import annotations
