@@ -235,6 +235,19 @@ def hold_counterfactual(
             "release_lead_steps": RELEASE_LEAD_STEPS, "variants": out}  # fmt: skip
 
 
+def vector_chunk_fn(trained, layout: dict):
+    """:func:`hold_counterfactual`'s ``chunk_fn`` for a trained vector-only run: the
+    concatenated inputs (N, width) split by ``layout`` into the policy's vector keys, and the
+    checkpoint's chunks predicted from them (``s2a2_jax.diagnose.chunk_predictor``)."""
+    import jax.numpy as jnp
+
+    from s2a2_jax.diagnose import chunk_predictor
+
+    keys = trained.policy_config.vector_keys
+    predict = chunk_predictor(trained)
+    return lambda x: predict({k: jnp.asarray(x[:, layout[k]]) for k in keys})
+
+
 def demo_vectors(dataset, vector_keys, limit: int | None = None) -> list[dict]:
     """The demonstrations' vector inputs as :func:`hold_counterfactual` takes them, read from
     the stored fields alone (no images decoded)."""
@@ -356,10 +369,7 @@ def main(argv=None) -> None:
 def _hold(args, cfg, trained, name: str) -> None:
     """:func:`hold_counterfactual` on variant ``name``'s trace, written to
     ``OUT/hold_<name>.json`` and printed."""
-    import jax.numpy as jnp
-
     from s2a2_jax import data, workspace
-    from s2a2_jax.diagnose import chunk_predictor
 
     pcfg = trained.policy_config
     if pcfg.vector_keys == ("state",) or any(k not in VECTOR_KEYS_OK for k in pcfg.obs_keys):
@@ -369,12 +379,7 @@ def _hold(args, cfg, trained, name: str) -> None:
     with np.load(args.out / f"trace_{name}.npz") as z:
         trace = {k: z[k] for k in z.files}
     layout = vector_layout(pcfg.vector_keys, trace["vectors"].shape[-1])
-    predict = chunk_predictor(trained)
-
-    def chunk_fn(x):
-        obs = {k: jnp.asarray(x[:, layout[k]]) for k in pcfg.vector_keys}
-        return predict(obs)
-
+    chunk_fn = vector_chunk_fn(trained, layout)
     ds = data.Dataset(workspace.dataset_root(cfg))
     demos = demo_vectors(ds, pcfg.vector_keys, limit=args.hold_demos)
     rep = hold_counterfactual(chunk_fn, layout, trace, summary["records"], summary["carry"], demos)

@@ -93,6 +93,34 @@ def test_trained_oracle_policy_matches_its_own_demonstrations(tmp_path):
     with pytest.raises(ValueError, match="'heard' is not a fact vector of this run"):
         diagnose.swap_sensitivity(run_cfg, pos, "heard", 0, 1)
 
+    # The closed-loop probe's hold counterfactual on the same model, its "trace" the
+    # demonstration itself held 3 steps before its opening: the nearest same-sound
+    # demonstration is that one, so no part taken from it changes the chunk (the inputs are
+    # split into the model's keys in the order the model reads them).
+    from benchmarks import probe_closed_loop as probe
+    from s2a2_jax import data
+
+    trained = workspace.load_trained(run_cfg)
+    pcfg = trained.policy_config
+    demos = probe.demo_vectors(data.Dataset(workspace.dataset_root(run_cfg)), pcfg.vector_keys)
+    d = demos[pos[0]]
+    r = probe.release_step(d["action"])
+    layout = probe.vector_layout(pcfg.vector_keys, d["vectors"].shape[-1])
+    assert r is not None and layout["state"] == slice(0, pcfg.d_state)
+    held = r - probe.RELEASE_LEAD_STEPS - probe.HOLD_AFTER_STEPS
+    carry = {"episodes": [{"episode": 0, "arrival_step": held}]}
+    rep = probe.hold_counterfactual(
+        probe.vector_chunk_fn(trained, layout), layout, {"vectors": d["vectors"][None]},
+        [{"sound_id": d["sound_id"]}], carry, demos,
+    )  # fmt: skip
+    v = rep["variants"]
+    assert rep["episodes"] == 1 and set(v) == {
+        "traced",
+        "demo",
+        *(f"{k} from demo" for k in layout),
+    }
+    assert all(x == v["demo"] for x in v.values()), v
+
 
 def _train_position(run_dir) -> int:
     split = run_dir / "split.json"  # absent when no demonstration was held out
