@@ -138,8 +138,6 @@ def carry_summary(trace: dict, records: list[dict]) -> dict:
     return {"episodes": out, "arrivals": arrivals}
 
 
-#: Observation keys a vector-only (``oracle*``) condition may have.
-VECTOR_KEYS_OK = ("state", "objects", "truth", "heard")
 #: :func:`hold_counterfactual`: the held state is read this many steps after the arrival.
 HOLD_AFTER_STEPS = 10
 #: ... and compared with the demonstrations' inputs this many steps before their opening.
@@ -323,13 +321,16 @@ def main(argv=None) -> None:
     cfg = dataclasses.replace(cfg, out_dir=str(args.run_dir.parent), run_name=args.run_dir.name)
     trained = workspace.load_trained(cfg)
     pipeline = run.eval_pipeline(cfg)
+    hold = _holder(args, cfg, trained) if args.hold else None
     args.out.mkdir(parents=True, exist_ok=True)
     for name in args.variants:
         path = args.out / f"probe_{name}.json"
         if path.exists():
             print(f"{name}: done already")
-            if args.hold and not (args.out / f"hold_{name}.json").exists():
-                _hold(args, cfg, trained, name)
+            if hold is not None and not (args.out / f"hold_{name}.json").exists():
+                with np.load(args.out / f"trace_{name}.npz") as z:
+                    trace = {k: z[k] for k in z.files}
+                hold(name, json.loads(path.read_text()), trace)
             continue
         pcfg = variant_config(trained.policy_config, name)
         t0 = time.perf_counter()
@@ -362,35 +363,40 @@ def main(argv=None) -> None:
         print(f"{name}: {res.summary()} ({dt:.0f} s); {kinds}; above a box {a['arrived']}, "
               f"opened there {a['opened']} (median {a['median_open_delay_steps']} steps "
               f"after arriving)", flush=True)  # fmt: skip
-        if args.hold:
-            _hold(args, cfg, trained, name)
+        if hold is not None:
+            hold(name, summary, res.trace)
 
 
-def _hold(args, cfg, trained, name: str) -> None:
-    """:func:`hold_counterfactual` on variant ``name``'s trace, written to
-    ``OUT/hold_<name>.json`` and printed."""
-    from s2a2_jax import data, workspace
+def _holder(args, cfg, trained):
+    """``hold(name, summary, trace)``: :func:`hold_counterfactual` on one variant's probe
+    summary and trace, written to ``OUT/hold_<name>.json`` and printed; the demonstrations and
+    the compiled chunk predictor are loaded once for every variant (the chunks do not depend on
+    the execution rule). None, with a message, for a condition that is not vector-only."""
+    from s2a2_jax import data, vocab, workspace
 
-    pcfg = trained.policy_config
-    if pcfg.vector_keys == ("state",) or any(k not in VECTOR_KEYS_OK for k in pcfg.obs_keys):
+    if cfg.condition not in vocab.DIAGNOSTIC_CONDITIONS:
         print(f"hold: {cfg.condition} is not a vector-only condition; skipped")
-        return
-    summary = json.loads((args.out / f"probe_{name}.json").read_text())
-    with np.load(args.out / f"trace_{name}.npz") as z:
-        trace = {k: z[k] for k in z.files}
-    layout = vector_layout(pcfg.vector_keys, trace["vectors"].shape[-1])
+        return None
+    keys = trained.policy_config.vector_keys
+    demos = demo_vectors(data.Dataset(workspace.dataset_root(cfg)), keys, limit=args.hold_demos)
+    # The demonstrations' vectors are concatenated as the trace's are: state, then the facts.
+    layout = vector_layout(keys, demos[0]["vectors"].shape[-1])
     chunk_fn = vector_chunk_fn(trained, layout)
-    ds = data.Dataset(workspace.dataset_root(cfg))
-    demos = demo_vectors(ds, pcfg.vector_keys, limit=args.hold_demos)
-    rep = hold_counterfactual(chunk_fn, layout, trace, summary["records"], summary["carry"], demos)
-    workspace.write_json(args.out / f"hold_{name}.json", {"run": args.run_dir.name, **rep})
-    print(f"hold ({name}, {rep['episodes']} episodes above a box, input {HOLD_AFTER_STEPS} steps "
-          f"after arriving; parts from the nearest same-sound demonstration "
-          f"{RELEASE_LEAD_STEPS} steps before its opening):")  # fmt: skip
-    for v, r in rep["variants"].items():
-        print(f"  {v:>22}: chunk opens {r['opens']:.0%}, largest finger target "
-              f"{r['median_max_finger_m']:.4f} m, opening at chunk step "
-              f"{r['median_open_chunk_step']}")  # fmt: skip
+
+    def hold(name: str, summary: dict, trace: dict) -> None:
+        rep = hold_counterfactual(
+            chunk_fn, layout, trace, summary["records"], summary["carry"], demos
+        )
+        workspace.write_json(args.out / f"hold_{name}.json", {"run": args.run_dir.name, **rep})
+        print(f"hold ({name}, {rep['episodes']} episodes above a box, input {HOLD_AFTER_STEPS} "
+              f"steps after arriving; parts from the nearest same-sound demonstration "
+              f"{RELEASE_LEAD_STEPS} steps before its opening):")  # fmt: skip
+        for v, r in rep["variants"].items():
+            print(f"  {v:>22}: chunk opens {r['opens']:.0%}, largest finger target "
+                  f"{r['median_max_finger_m']:.4f} m, opening at chunk step "
+                  f"{r['median_open_chunk_step']}")  # fmt: skip
+
+    return hold
 
 
 if __name__ == "__main__":
