@@ -45,6 +45,15 @@ def pytest_configure(config):
         run.enable_compilation_cache(folder)
 
 
+def pytest_collection_modifyitems(session, config, items):
+    """The modules that hold a ``slow`` test run first, each module's tests kept together and in
+    their order (module fixtures are built once per worker as before). pytest-xdist hands tests
+    to its workers in this order, so the minutes-long tests start early and the suite ends on
+    short ones instead of one worker finishing a long test alone."""
+    heavy = {item.module.__name__ for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.module.__name__ not in heavy)
+
+
 def pytest_unconfigure(config):
     for folder in _OWNED:
         shutil.rmtree(folder, ignore_errors=True)
