@@ -2,7 +2,7 @@
 under several execution rules, every episode's trajectory kept.
 
     python benchmarks/probe_closed_loop.py RUN_DIR OUT [--variants asis snap k0.3 ...]
-        [--episodes 100] [--hold [--hold-demos N]]
+        [--episodes 100] [--hold [--hold-demos N] [--hold-after N] [--hold-unopened]]
 
 For each variant not already in ``OUT`` it evaluates the run's latest checkpoint on the run's
 fresh evaluation scenes (the key of ``--stage eval``) with ``record_trace`` on and writes
@@ -177,13 +177,22 @@ def vector_layout(vector_keys, width: int) -> dict[str, slice]:
 
 
 def hold_counterfactual(
-    chunk_fn, layout: dict, trace: dict, records: list, carry: dict, demos: list[dict]
+    chunk_fn,
+    layout: dict,
+    trace: dict,
+    records: list,
+    carry: dict,
+    demos: list[dict],
+    after_steps: int = HOLD_AFTER_STEPS,
+    unopened_only: bool = False,
 ) -> dict:
     """Which input withholds the opening at a hold: for every episode that arrived above a
-    box, the policy's chunk predicted from its own input :data:`HOLD_AFTER_STEPS` after the
-    arrival, then with one part of that input (a key of ``layout``, or all of it) replaced by
-    the same part of the nearest demonstration of the same sound (nearest in the state),
-    :data:`RELEASE_LEAD_STEPS` before that demonstration's opening, whose chunk opens.
+    box (with ``unopened_only``, every one that never opened there), the policy's chunk
+    predicted from its own input ``after_steps`` after the arrival (default
+    :data:`HOLD_AFTER_STEPS`), then with one part of that input (a key of ``layout``, or all of
+    it) replaced by the same part of the nearest demonstration of the same sound (nearest in
+    the state), :data:`RELEASE_LEAD_STEPS` before that demonstration's opening, whose chunk
+    opens.
 
     ``chunk_fn``: ``(N, width)`` unnormalized inputs -> ``(N, H, action_dim)`` unnormalized
     actions. ``demos``: per demonstration ``{"vectors": (T, width), "action": (T, A),
@@ -197,14 +206,16 @@ def hold_counterfactual(
             ref.append((d["sound_id"], d["vectors"][r - RELEASE_LEAD_STEPS]))
     if not ref:
         raise ValueError("no demonstration opens after its grasp: no hold to compare with")
+    if isinstance(after_steps, bool) or not isinstance(after_steps, int) or after_steps < 0:
+        raise ValueError(f"after_steps must be an integer >= 0, got {after_steps!r}")
     vec = np.asarray(trace["vectors"])
     st = layout["state"]
     held, alike = [], []
     for e in carry["episodes"]:
         ta = e.get("arrival_step")
-        if ta is None:
+        if ta is None or (unopened_only and e.get("open_delay_steps") is not None):
             continue
-        t = min(ta + HOLD_AFTER_STEPS, vec.shape[1] - 1)
+        t = min(ta + after_steps, vec.shape[1] - 1)
         v = vec[e["episode"], t]
         sound = records[e["episode"]].get("sound_id")
         pool = [w for s, w in ref if s == sound] or [w for _, w in ref]
@@ -212,7 +223,8 @@ def hold_counterfactual(
         held.append(v)
         alike.append(near)
     if not held:
-        return {"episodes": 0, "variants": {}}
+        return {"episodes": 0, "hold_after_steps": after_steps,
+                "unopened_only": unopened_only, "variants": {}}  # fmt: skip
     held, alike = np.stack(held), np.stack(alike)
     inputs = {"traced": held, "demo": alike}
     for name, sl in layout.items():
@@ -229,8 +241,9 @@ def hold_counterfactual(
             "median_max_finger_m": float(np.median(fingers.max(-1))),
             "median_open_chunk_step": float(np.median(first)) if first else None,
         }
-    return {"episodes": len(held), "hold_after_steps": HOLD_AFTER_STEPS,
-            "release_lead_steps": RELEASE_LEAD_STEPS, "variants": out}  # fmt: skip
+    return {"episodes": len(held), "hold_after_steps": after_steps,
+            "unopened_only": unopened_only, "release_lead_steps": RELEASE_LEAD_STEPS,
+            "variants": out}  # fmt: skip
 
 
 def vector_chunk_fn(trained, layout: dict):
@@ -309,7 +322,21 @@ def main(argv=None) -> None:
         metavar="N",
         help="compare with the first N demonstrations only (default: all)",
     )
+    ap.add_argument(
+        "--hold-after",
+        type=int,
+        default=HOLD_AFTER_STEPS,
+        metavar="N",
+        help=f"the hold's input N steps after arriving above the box (default {HOLD_AFTER_STEPS})",
+    )
+    ap.add_argument(
+        "--hold-unopened",
+        action="store_true",
+        help="only the episodes that never opened above the box",
+    )
     args = ap.parse_args(argv)
+    if args.hold_after < 0:
+        ap.error(f"--hold-after must be >= 0, got {args.hold_after}")
 
     import jax
 
@@ -327,7 +354,7 @@ def main(argv=None) -> None:
         path = args.out / f"probe_{name}.json"
         if path.exists():
             print(f"{name}: done already")
-            if hold is not None and not (args.out / f"hold_{name}.json").exists():
+            if hold is not None and not (args.out / hold_file(name, args)).exists():
                 with np.load(args.out / f"trace_{name}.npz") as z:
                     trace = {k: z[k] for k in z.files}
                 hold(name, json.loads(path.read_text()), trace)
@@ -367,6 +394,12 @@ def main(argv=None) -> None:
             hold(name, summary, res.trace)
 
 
+def hold_file(variant: str, args) -> str:
+    """``hold_<variant>.json``, with ``_after<N>`` and ``_unopened`` for the other settings."""
+    tail = "" if args.hold_after == HOLD_AFTER_STEPS else f"_after{args.hold_after}"
+    return f"hold_{variant}{tail}{'_unopened' if args.hold_unopened else ''}.json"
+
+
 def _holder(args, cfg, trained):
     """``hold(name, summary, trace)``: :func:`hold_counterfactual` on one variant's probe
     summary and trace, written to ``OUT/hold_<name>.json`` and printed; the demonstrations and
@@ -385,10 +418,12 @@ def _holder(args, cfg, trained):
 
     def hold(name: str, summary: dict, trace: dict) -> None:
         rep = hold_counterfactual(
-            chunk_fn, layout, trace, summary["records"], summary["carry"], demos
-        )
-        workspace.write_json(args.out / f"hold_{name}.json", {"run": args.run_dir.name, **rep})
-        print(f"hold ({name}, {rep['episodes']} episodes above a box, input {HOLD_AFTER_STEPS} "
+            chunk_fn, layout, trace, summary["records"], summary["carry"], demos,
+            after_steps=args.hold_after, unopened_only=args.hold_unopened,
+        )  # fmt: skip
+        workspace.write_json(args.out / hold_file(name, args), {"run": args.run_dir.name, **rep})
+        which = "never opened there" if args.hold_unopened else "above a box"
+        print(f"hold ({name}, {rep['episodes']} episodes {which}, input {args.hold_after} "
               f"steps after arriving; parts from the nearest same-sound demonstration "
               f"{RELEASE_LEAD_STEPS} steps before its opening):")  # fmt: skip
         for v, r in rep["variants"].items():

@@ -155,3 +155,45 @@ def test_hold_counterfactual_names_the_input_that_withholds_the_opening():
         probe.hold_counterfactual(chunk_fn, layout, trace, records, carry, demos[:0])
     with pytest.raises(ValueError, match="too small"):
         probe.vector_layout(("state", "objects", "heard"), 16)
+
+
+def test_hold_counterfactual_reads_the_input_when_asked_and_can_keep_the_unopened():
+    """The hold's input is read ``after_steps`` after each arrival (clipped to the trace), and
+    ``unopened_only`` keeps the episodes that never opened above the box; a policy that opens
+    from step 40 on tells the three settings apart."""
+    import pytest
+
+    layout = probe.vector_layout(("state", "objects", "heard"), 3 + 10 + 6)
+
+    def chunk_fn(x):
+        a = np.zeros((len(x), 20, 9), np.float32)
+        a[..., 7] = np.where(x[:, :1] >= 40, 0.03, 0.0)
+        return a
+
+    t_len, width = 60, 19
+    demo_act = np.zeros((t_len, 9), np.float32)
+    demo_act[:, 7] = 0.03
+    demo_act[10:40, 7] = 0.0
+    demo = {"vectors": np.zeros((t_len, width), np.float32), "action": demo_act, "sound_id": 0}
+    trace = {"vectors": np.zeros((2, t_len, width), np.float32)}
+    trace["vectors"][:, :, 0] = np.arange(t_len)  # the state reads the step
+    carry = {
+        "episodes": [
+            {"episode": 0, "arrival_step": 20, "open_delay_steps": 25},
+            {"episode": 1, "arrival_step": 30, "open_delay_steps": None},
+        ]
+    }
+    records = [{"sound_id": 0}] * 2
+    hold = lambda **kw: probe.hold_counterfactual(  # noqa: E731
+        chunk_fn, layout, trace, records, carry, [demo], **kw
+    )
+    assert hold()["variants"]["traced"]["opens"] == 0.5  # steps 30 and 40: the default 10
+    assert hold(after_steps=0)["variants"]["traced"]["opens"] == 0.0  # steps 20 and 30
+    at20 = hold(after_steps=20)
+    assert at20["hold_after_steps"] == 20 and at20["variants"]["traced"]["opens"] == 1.0
+    late = hold(after_steps=10, unopened_only=True)
+    assert late["episodes"] == 1 and late["unopened_only"] is True
+    assert late["variants"]["traced"]["opens"] == 1.0  # episode 1 alone, step 40
+    assert hold(after_steps=500)["variants"]["traced"]["opens"] == 1.0  # the last step
+    with pytest.raises(ValueError, match="after_steps must be an integer >= 0, got -1"):
+        hold(after_steps=-1)
