@@ -24,6 +24,7 @@ shift 5
 source benchmarks/device_env.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv 2>/dev/null
 mkdir -p "$out"
+rm -f "$out/run_dir.txt"  # written only once training finished: no stale run is probed
 python3 - "$task" "$cond" "$episodes" "$noise" "$out/run_dir.txt" "${STEPS:-}" <<'EOF' 2>&1 \
   | grep -v -i "warp\|it/s\|s/it" | tail -40
 import sys
@@ -43,7 +44,7 @@ run.stage_collect(cfg)
 run.stage_train(cfg)
 Path(sys.argv[5]).write_text(str(workspace.run_dir(cfg)))
 EOF
-run_dir=$(cat "$out/run_dir.txt") || exit 1
+run_dir=$(cat "$out/run_dir.txt" 2>/dev/null) || { echo "training did not finish" >&2; exit 1; }
 name=$(basename "$run_dir")${STEPS:+_steps$STEPS}
 mkdir -p "$out/runs/$name"
 cp "$run_dir"/*.json "$run_dir"/*.jsonl "$run_dir"/*.png "$out/runs/$name/" 2>/dev/null

@@ -199,6 +199,8 @@ def hold_counterfactual(
     "sound_id": int}``. Returns per variant (``traced``, ``demo``, ``<key> from demo``) the
     share of chunks that open (a finger target above :data:`OPEN_CMD_M`), the median of their
     largest finger target and the median chunk step of the opening."""
+    if isinstance(after_steps, bool) or not isinstance(after_steps, int) or after_steps < 0:
+        raise ValueError(f"after_steps must be an integer >= 0, got {after_steps!r}")
     ref = []
     for d in demos:
         r = release_step(d["action"])
@@ -206,8 +208,6 @@ def hold_counterfactual(
             ref.append((d["sound_id"], d["vectors"][r - RELEASE_LEAD_STEPS]))
     if not ref:
         raise ValueError("no demonstration opens after its grasp: no hold to compare with")
-    if isinstance(after_steps, bool) or not isinstance(after_steps, int) or after_steps < 0:
-        raise ValueError(f"after_steps must be an integer >= 0, got {after_steps!r}")
     vec = np.asarray(trace["vectors"])
     st = layout["state"]
     held, alike = [], []
@@ -402,7 +402,7 @@ def hold_file(variant: str, args) -> str:
 
 def _holder(args, cfg, trained):
     """``hold(name, summary, trace)``: :func:`hold_counterfactual` on one variant's probe
-    summary and trace, written to ``OUT/hold_<name>.json`` and printed; the demonstrations and
+    summary and trace, written to ``OUT/`` :func:`hold_file` and printed; the demonstrations and
     the compiled chunk predictor are loaded once for every variant (the chunks do not depend on
     the execution rule). None, with a message, for a condition that is not vector-only."""
     from s2a2_jax import data, vocab, workspace
