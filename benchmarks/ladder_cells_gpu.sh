@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Several ladder cells of one task trained side by side on one GPU, each then evaluated by the
+# closed-loop probe (as benchmarks/ladder_probe_gpu.sh does for one cell):
+#
+#   bash benchmarks/ladder_cells_gpu.sh OUTDIR TASK EPISODES OBS_NOISE CONDITION... [-- PROBE-ARGS...]
+#   e.g. STEPS=20000 bash benchmarks/ladder_cells_gpu.sh $OUT li 100 0.1 oracle_heard oracle \
+#            -- --variants asis
+#
+# The demonstrations are collected first, one condition after the other with the whole GPU
+# (conditions that read the same dataset find it complete and skip); then every cell trains
+# and is probed in its own process, each given an equal share of the GPU's memory. The ACT
+# `quick` step at the ladder's batch leaves most of the GPU idle, so two cells side by side take
+# little longer than one. Each cell's records land in OUTDIR/<condition>/ as
+# ladder_probe_gpu.sh writes them, its log in OUTDIR/log_<condition>.txt.
+set -uo pipefail
+out="${1:?OUTDIR}"
+task="${2:?TASK}"
+episodes="${3:?EPISODES}"
+noise="${4:?OBS_NOISE}"
+shift 4
+conds=()
+while [[ $# -gt 0 && "$1" != "--" ]]; do conds+=("$1"); shift; done
+[[ "${1:-}" == "--" ]] && shift
+if [[ ${#conds[@]} -eq 0 ]]; then
+  echo "ladder_cells_gpu.sh: name at least one condition after OBS_NOISE" >&2
+  exit 2
+fi
+source benchmarks/device_env.sh
+mkdir -p "$out"
+for cond in "${conds[@]}"; do
+  python3 - "$task" "$cond" "$episodes" "$noise" <<'EOF' 2>&1 | grep -v -i "warp\|it/s\|s/it" | tail -5
+import sys
+
+from s2a2_jax import ladder, run
+
+task, cond, episodes, noise = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+lc = ladder.LadderConfig(tasks=(task,), policies=("act",), conditions=(cond,), episodes=episodes,
+                         eval_episodes=100, collect_batch=200, obs_noise=noise,
+                         data_dir="data/ladder_gpu")
+run.stage_collect(ladder.run_config(lc, task, "act", cond))
+EOF
+done
+XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / ${#conds[@]}:.2f}')")
+export XLA_PYTHON_CLIENT_MEM_FRACTION
+pids=()
+for cond in "${conds[@]}"; do
+  bash benchmarks/ladder_probe_gpu.sh "$out/$cond" "$task" "$cond" "$episodes" "$noise" "$@" \
+    > "$out/log_$cond.txt" 2>&1 &
+  pids+=($!)
+done
+rc=0
+for pid in "${pids[@]}"; do wait "$pid" || rc=1; done
+for cond in "${conds[@]}"; do echo "== $cond"; tail -25 "$out/log_$cond.txt"; done
+exit $rc
