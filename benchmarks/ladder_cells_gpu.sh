@@ -10,8 +10,8 @@
 # (conditions that read the same dataset find it complete and skip); then every cell trains
 # and is probed in its own process, each given an equal share of the GPU's memory. The ACT
 # `quick` step at the ladder's batch leaves most of the GPU idle, so two cells side by side take
-# little longer than one. Each cell's records land in OUTDIR/<condition>/ as
-# ladder_probe_gpu.sh writes them, its log in OUTDIR/log_<condition>.txt.
+# little longer than one. Each cell's probe lands in OUTDIR/<condition>/ as ladder_probe_gpu.sh
+# writes it, the run's small records in OUTDIR/runs/<run name>/, its log in OUTDIR/log_<condition>.txt.
 set -uo pipefail
 out="${1:?OUTDIR}"
 task="${2:?TASK}"
@@ -50,5 +50,10 @@ for cond in "${conds[@]}"; do
 done
 rc=0
 for pid in "${pids[@]}"; do wait "$pid" || rc=1; done
-for cond in "${conds[@]}"; do echo "== $cond"; tail -25 "$out/log_$cond.txt"; done
+# The runs' records one level up (OUTDIR/runs/<run name>/): the device returns two levels only.
+mkdir -p "$out/runs"
+for cond in "${conds[@]}"; do
+  mv "$out/$cond/runs/"* "$out/runs/" 2>/dev/null && rmdir "$out/$cond/runs"
+  echo "== $cond"; tail -25 "$out/log_$cond.txt"
+done
 exit $rc
