@@ -12,3 +12,25 @@ if [[ -d .whl ]]; then
   export PYTHONPATH=/tmp/site:$PWD
 fi
 export PYTHONUNBUFFERED=1 S2A2_COMPILATION_CACHE="${S2A2_COMPILATION_CACHE:-/tmp/s2a2_jax_cache}"
+
+# For the scripts that run several cells side by side: `split_conditions AFTER WORDS...` puts
+# the words before "--" into the array CONDS and those after it into PROBE_ARGS, and refuses an
+# empty CONDS (AFTER names the argument they follow, for the message).
+split_conditions() {
+  local after="$1"
+  shift
+  CONDS=()
+  while [[ $# -gt 0 && "$1" != "--" ]]; do CONDS+=("$1"); shift; done
+  [[ "${1:-}" == "--" ]] && shift
+  PROBE_ARGS=("$@")
+  if [[ ${#CONDS[@]} -eq 0 ]]; then
+    echo "$(basename "$0"): name at least one condition after $after" >&2
+    return 2
+  fi
+}
+# `share_gpu_memory N`: each of N processes side by side preallocates an equal share of the
+# GPU's memory (0.9 / N of it).
+share_gpu_memory() {
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / $1:.2f}')")
+  export XLA_PYTHON_CLIENT_MEM_FRACTION
+}

@@ -18,16 +18,10 @@ task="${2:?TASK}"
 episodes="${3:?EPISODES}"
 noise="${4:?OBS_NOISE}"
 shift 4
-conds=()
-while [[ $# -gt 0 && "$1" != "--" ]]; do conds+=("$1"); shift; done
-[[ "${1:-}" == "--" ]] && shift
-if [[ ${#conds[@]} -eq 0 ]]; then
-  echo "ladder_cells_gpu.sh: name at least one condition after OBS_NOISE" >&2
-  exit 2
-fi
 source benchmarks/device_env.sh
+split_conditions OBS_NOISE "$@" || exit 2
 mkdir -p "$out"
-for cond in "${conds[@]}"; do
+for cond in "${CONDS[@]}"; do
   python3 - "$task" "$cond" "$episodes" "$noise" <<'EOF' 2>&1 | grep -v -i "warp\|it/s\|s/it" | tail -5
 import sys
 
@@ -40,11 +34,11 @@ lc = ladder.LadderConfig(tasks=(task,), policies=("act",), conditions=(cond,), e
 run.stage_collect(ladder.run_config(lc, task, "act", cond))
 EOF
 done
-XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / ${#conds[@]}:.2f}')")
-export XLA_PYTHON_CLIENT_MEM_FRACTION
+share_gpu_memory "${#CONDS[@]}"
 pids=()
-for cond in "${conds[@]}"; do
-  bash benchmarks/ladder_probe_gpu.sh "$out/$cond" "$task" "$cond" "$episodes" "$noise" "$@" \
+for cond in "${CONDS[@]}"; do
+  bash benchmarks/ladder_probe_gpu.sh "$out/$cond" "$task" "$cond" "$episodes" "$noise" \
+    "${PROBE_ARGS[@]}" \
     > "$out/log_$cond.txt" 2>&1 &
   pids+=($!)
 done
@@ -52,7 +46,7 @@ rc=0
 for pid in "${pids[@]}"; do wait "$pid" || rc=1; done
 # The runs' records one level up (OUTDIR/runs/<run name>/): the device returns two levels only.
 mkdir -p "$out/runs"
-for cond in "${conds[@]}"; do
+for cond in "${CONDS[@]}"; do
   mv "$out/$cond/runs/"* "$out/runs/" 2>/dev/null && rmdir "$out/$cond/runs"
   echo "== $cond"; tail -25 "$out/log_$cond.txt"
 done

@@ -19,14 +19,8 @@ set -uo pipefail
 out="${1:?OUTDIR}"
 task="${2:?TASK}"
 shift 2
-conds=()
-while [[ $# -gt 0 && "$1" != "--" ]]; do conds+=("$1"); shift; done
-[[ "${1:-}" == "--" ]] && shift
-if [[ ${#conds[@]} -eq 0 ]]; then
-  echo "table_probe_gpu.sh: name at least one condition after TASK" >&2
-  exit 2
-fi
 source benchmarks/device_env.sh
+split_conditions TASK "$@" || exit 2
 export S2A2_COMMIT="${S2A2_COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo unknown)}"
 nvidia-smi --query-gpu=name,memory.total --format=csv 2>/dev/null
 mkdir -p "$out"
@@ -38,25 +32,24 @@ BUDGET=(--preset quick --task "$task" --policy act --episodes "$EPISODES"
         --checkpoint-every "$(( STEPS / 4 > 250 ? STEPS / 4 : 250 ))"
         --model.temporal-ensemble-coeff "${ENSEMBLE:-0.1}" --resume
         --data-dir data/repro --out-dir runs/repro_probe)
-python3 train.py --stage collect "${BUDGET[@]}" --condition "${conds[0]}" 2>&1 \
+python3 train.py --stage collect "${BUDGET[@]}" --condition "${CONDS[0]}" 2>&1 \
   | grep -v -i "warp\|it/s\|s/it" | tail -5
-XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / ${#conds[@]}:.2f}')")
-export XLA_PYTHON_CLIENT_MEM_FRACTION
+share_gpu_memory "${#CONDS[@]}"
 pids=()
-for cond in "${conds[@]}"; do
+for cond in "${CONDS[@]}"; do
   name="${task}_act_${cond}"
   (
     python3 train.py --stage train "${BUDGET[@]}" --condition "$cond" --run-name "$name" 2>&1 \
-      | grep -v -i "warp\|it/s\|s/it" | tail -8
+      | grep -v -i "warp\|it/s\|s/it" | tail -8 || { echo "training failed" >&2; exit 1; }
     run_dir="runs/repro_probe/$name"
     mkdir -p "$out/runs/$name"
     cp "$run_dir"/*.json "$run_dir"/*.jsonl "$run_dir"/*.png "$out/runs/$name/" 2>/dev/null
-    python3 benchmarks/probe_closed_loop.py "$run_dir" "$out/probe_$name" "$@" 2>&1 \
+    python3 benchmarks/probe_closed_loop.py "$run_dir" "$out/probe_$name" "${PROBE_ARGS[@]}" 2>&1 \
       | grep -v -i "warp\|it/s\|s/it"
   ) > "$out/log_$cond.txt" 2>&1 &
   pids+=($!)
 done
 rc=0
 for pid in "${pids[@]}"; do wait "$pid" || rc=1; done
-for cond in "${conds[@]}"; do echo "== $cond"; tail -12 "$out/log_$cond.txt"; done
+for cond in "${CONDS[@]}"; do echo "== $cond"; tail -12 "$out/log_$cond.txt"; done
 exit $rc
