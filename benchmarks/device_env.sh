@@ -29,8 +29,9 @@ split_conditions() {
   fi
 }
 # `share_gpu_memory N`: each of N processes side by side preallocates an equal share of the
-# GPU's memory (0.9 / N of it).
+# GPU's memory (0.9 / N of it, or of XLA_PYTHON_CLIENT_MEM_FRACTION where the caller set one:
+# two such scripts side by side, each started with 0.45).
 share_gpu_memory() {
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{0.9 / $1:.2f}')")
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$(python3 -c "print(f'{${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.9} / $1:.2f}')")
   export XLA_PYTHON_CLIENT_MEM_FRACTION
 }

@@ -5,10 +5,11 @@
 #   bash benchmarks/ladder_probe_gpu.sh OUTDIR TASK CONDITION EPISODES OBS_NOISE [PROBE-ARGS...]
 #   e.g. bash benchmarks/ladder_probe_gpu.sh $OUT li oracle_heard 400 0.03 --variants asis --hold
 #        STEPS=30000 bash benchmarks/ladder_probe_gpu.sh $OUT li oracle_heard 400 0.1 --variants asis
+#        POLICY=diffusion bash benchmarks/ladder_probe_gpu.sh $OUT localization oracle 400 0.1
 #
-# ACT at the ladder's settings (python -m s2a2_jax.ladder's run_config: quick preset, 10,000
-# steps or $STEPS, k = 0.1; li doubles EPISODES), demonstrations collected 200 at a time into
-# ./data/ladder_gpu, the run in ./runs/ladder_gpu (a warm machine keeps both; a killed call
+# ACT (or $POLICY, e.g. diffusion) at the ladder's settings (python -m s2a2_jax.ladder's
+# run_config: quick preset, 10,000 steps or $STEPS, k = 0.1; li doubles EPISODES),
+# demonstrations collected 200 at a time into ./data/ladder_gpu, the run in ./runs/ladder_gpu (a warm machine keeps both; a killed call
 # resumes from the last checkpoint). The probe evaluates the run's checkpoint on the same 100
 # fresh scenes as the ladder's evaluation (the `--stage eval` key) with the same execution rule
 # for `asis`, so its success rate is the cell's figure; its JSON and the run's small records
@@ -25,7 +26,8 @@ source benchmarks/device_env.sh
 nvidia-smi --query-gpu=name,memory.total --format=csv 2>/dev/null
 mkdir -p "$out"
 rm -f "$out/run_dir.txt"  # written only once training finished: no stale run is probed
-python3 - "$task" "$cond" "$episodes" "$noise" "$out/run_dir.txt" "${STEPS:-}" <<'EOF' 2>&1 \
+python3 - "$task" "$cond" "$episodes" "$noise" "$out/run_dir.txt" "${STEPS:-}" "${POLICY:-act}" \
+  <<'EOF' 2>&1 \
   | grep -v -i "warp\|it/s\|s/it" | tail -40
 import sys
 from pathlib import Path
@@ -34,12 +36,13 @@ from s2a2_jax import ladder, run, workspace
 
 task, cond, episodes, noise = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
 steps = int(sys.argv[6]) if sys.argv[6] else None
+policy = sys.argv[7]
 # A run of another step count gets its own folder (a cell's run name does not hold its steps).
 out_dir = "runs/ladder_gpu" if steps is None else f"runs/ladder_gpu_{steps}"
-lc = ladder.LadderConfig(tasks=(task,), policies=("act",), conditions=(cond,), episodes=episodes,
+lc = ladder.LadderConfig(tasks=(task,), policies=(policy,), conditions=(cond,), episodes=episodes,
                          eval_episodes=100, collect_batch=200, obs_noise=noise, steps=steps,
                          data_dir="data/ladder_gpu", out_dir=out_dir)
-cfg = ladder.run_config(lc, task, "act", cond)
+cfg = ladder.run_config(lc, task, policy, cond)
 run.stage_collect(cfg)
 run.stage_train(cfg)
 Path(sys.argv[5]).write_text(str(workspace.run_dir(cfg)))
