@@ -8,13 +8,13 @@
 #        POLICY=diffusion bash benchmarks/ladder_probe_gpu.sh $OUT localization oracle 400 0.1
 #
 # ACT (or $POLICY, e.g. diffusion) at the ladder's settings (python -m s2a2_jax.ladder's
-# run_config: quick preset, 10,000 steps or $STEPS, k = 0.1; li doubles EPISODES),
-# demonstrations collected 200 at a time into ./data/ladder_gpu, the run in ./runs/ladder_gpu (a warm machine keeps both; a killed call
-# resumes from the last checkpoint). The probe evaluates the run's checkpoint on the same 100
-# fresh scenes as the ladder's evaluation (the `--stage eval` key) with the same execution rule
-# for `asis`, so its success rate is the cell's figure; its JSON and the run's small records
-# land in OUTDIR/probe_<run name>/ and OUTDIR/runs/<run name>/ (with _steps<STEPS> when set;
-# such a run trains in ./runs/ladder_gpu_<STEPS>).
+# run_config: quick preset, 10,000 steps or $STEPS, k = 0.1; li doubles EPISODES), demonstrations
+# collected 200 at a time into ./data/ladder_gpu, the run in ./runs/ladder_gpu (a warm machine
+# keeps both; a killed call resumes from the last checkpoint). The probe evaluates the run's
+# checkpoint on the same 100 fresh scenes as the ladder's evaluation (the `--stage eval` key) with
+# the same execution rule for `asis`, so its success rate is the cell's figure; its JSON and the
+# run's small records land in OUTDIR/probe_<run name>/ and OUTDIR/runs/<run name>/ (with
+# _steps<STEPS> when set; such a run trains in ./runs/ladder_gpu_<STEPS>).
 set -uo pipefail
 out="${1:?OUTDIR}"
 task="${2:?TASK}"
