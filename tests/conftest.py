@@ -54,6 +54,30 @@ def pytest_collection_modifyitems(session, config, items):
     items.sort(key=lambda item: item.module.__name__ not in heavy)
 
 
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """``-n N`` (``--dist load``) hands out whole modules: pytest-xdist's load scheduler sends
+    runs of consecutive tests, each run's end extended here to the end of its module. Split
+    between the workers, a module's fixtures are built on each of them (test_export's
+    ``exported``: minutes of compiling and exporting, built a second time for the module's last
+    tests once the first worker's initial share ended inside the module); kept together, once.
+    The order and the dynamic balance (how many tests each worker is sent, when) stay xdist's."""
+    if config.getvalue("dist") != "load":
+        return None
+    from xdist.scheduler import LoadScheduling
+
+    class ModuleLoadScheduling(LoadScheduling):
+        def _send_tests(self, node, num):
+            module = lambda i: self.collection[self.pending[i]].split("::", 1)[0]
+            if 0 < num < len(self.pending):
+                last = module(num - 1)
+                while num < len(self.pending) and module(num) == last:
+                    num += 1
+            super()._send_tests(node, num)
+
+    return ModuleLoadScheduling(config, log)
+
+
 def pytest_unconfigure(config):
     for folder in _OWNED:
         shutil.rmtree(folder, ignore_errors=True)

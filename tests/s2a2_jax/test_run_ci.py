@@ -8,16 +8,23 @@ import train
 
 
 @pytest.mark.slow
-def test_ci_preset_end_to_end(tmp_path):
+def test_ci_preset_end_to_end(tmp_path, ci_data_dir, capsys):
+    """The dataset is the shared ci one (``conftest.ci_data_dir``: collected once per test
+    process by ``train.py --stage collect --preset ci``); the default stage finds it complete."""
     args = [
         "--preset",
         "ci",
         "--data-dir",
-        str(tmp_path / "data"),
+        str(ci_data_dir),
         "--out-dir",
         str(tmp_path / "runs"),
     ]
     assert train.main(args) == 0
+    # The default stage ran the collection stage first: it found the copied dataset complete
+    # (whitespace dropped: the console wraps long lines).
+    said = "".join(capsys.readouterr().out.split())
+    want = f"{ci_data_dir / 'localization_32px'}: 2 episodes already collected"
+    assert "".join(want.split()) in said, said[-3000:]
     run = tmp_path / "runs" / "localization_act_s2a2_s0"
     ev = json.loads((run / "eval.json").read_text())
     assert ev["episodes_per_seed"] == 2 and len(ev["episodes"][0]) == 2
@@ -34,7 +41,7 @@ def test_ci_preset_end_to_end(tmp_path):
     assert probe["video"]["codec"] == "h264" and probe["video"]["frames"] > 2
     assert probe["audio"]["channels"] == 1
     assert abs(probe["audio"]["duration_s"] - probe["video"]["frames"] / 30) < 0.2
-    ds = json.loads((tmp_path / "data" / "localization_32px" / "dataset.json").read_text())
+    ds = json.loads((ci_data_dir / "localization_32px" / "dataset.json").read_text())
     assert len(ds["episodes"]) == 2 and ds["complete"]
     # A second run finds the dataset complete and resumes training from its last checkpoint.
     assert train.main(args + ["--stage", "train", "--resume", "--steps", "6"]) == 0

@@ -101,15 +101,16 @@ def test_sweep_stage_is_a_flag_of_train_py():
 
 
 @pytest.mark.slow
-def test_sweep_on_the_ci_preset(tmp_path):
+def test_sweep_on_the_ci_preset(tmp_path, ci_data_dir):
     """``python -m s2a2_jax.sweep`` at the ci size: the default point and 2 arrays, real
-    stages (the 2-array dataset re-featurized from the default one, not simulated again)."""
+    stages (the 2-array dataset re-featurized from the default one, not simulated again; the
+    default one is the shared ci dataset, ``conftest.ci_data_dir``)."""
     import json
 
     res = tmp_path / "results"
     args = [
         "--preset", "ci", "--eval-episodes", "1",
-        "--data-dir", str(tmp_path / "data"), "--out-dir", str(tmp_path / "runs"),
+        "--data-dir", str(ci_data_dir), "--out-dir", str(tmp_path / "runs"),
         "--sweep.axes", "n_arrays", "--sweep.n-arrays", "2",
         "--sweep.results-dir", str(res),
     ]  # fmt: skip
@@ -118,7 +119,7 @@ def test_sweep_on_the_ci_preset(tmp_path):
     assert set(cells) == {"default", "n_arrays"}
     assert cells["n_arrays"]["settings"]["n_arrays"] == 2
     assert 0.0 <= cells["n_arrays"]["success_rate_mean"] <= 1.0
-    variant = [p for p in (tmp_path / "data").iterdir() if "_audio" in p.name]
+    variant = [p for p in ci_data_dir.iterdir() if "_audio" in p.name]
     assert len(variant) == 1
     meta = json.loads((variant[0] / "dataset.json").read_text())
     assert meta["featurized"]["source"] == "localization_32px"

@@ -103,8 +103,9 @@ def test_paper_table_is_complete():
 
 
 @pytest.mark.slow
-def test_table_stage_on_the_ci_preset(tmp_path):
-    """``train.py --stage table`` at the ci preset: 2 conditions x 2 vmapped seeds, real stages."""
+def test_table_stage_on_the_ci_preset(tmp_path, ci_data_dir):
+    """``train.py --stage table`` at the ci preset: 2 conditions x 2 vmapped seeds, real stages
+    (training and evaluation; the ci dataset is the shared one, ``conftest.ci_data_dir``)."""
     import train
 
     res = tmp_path / "results"
@@ -120,7 +121,7 @@ def test_table_stage_on_the_ci_preset(tmp_path):
         "--model.temporal-ensemble-coeff",
         "0.1",
         "--data-dir",
-        str(tmp_path / "data"),
+        str(ci_data_dir),
         "--out-dir",
         str(tmp_path / "runs"),
         "--table.results-dir",
