@@ -1,14 +1,15 @@
 """Where the identification policies' picks go: the fingertip centre's offset from the cube when
 the policy first closes the fingers, for the episodes that lifted the cube and those that never did.
 
-    python results/table_gpu/2026-12-24/identification_probe/reach.py
+    python results/table_gpu/2026-12-24/identification_probe/reach.py [PROBE_DIR...]
 
-Reads each ``probe_<run>/probe_asis.json`` (outcomes, the carry summary's largest rise) and
+Reads each probe folder's ``probe_asis.json`` (outcomes, the carry summary's largest rise) and
 ``trace_asis.npz`` (per step: cube centre ``target_pos``, fingertip centre ``ee_pos``, executed
-``action``) beside it.
+``action``) beside it; without arguments, this folder's two identification runs.
 """
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +19,12 @@ CLOSED_M = 0.01  # a finger command below this (of 0.04 m open) is a closing gra
 LIFT_M = 0.03  # the probe's "lifted": the cube rose this far above its start
 
 
-def main():
-    for run in ("identification_act_s2a2", "identification_act_wo_spat"):
-        d = json.loads((HERE / f"probe_{run}" / "probe_asis.json").read_text())
-        t = np.load(HERE / f"probe_{run}" / "trace_asis.npz")
+def main(dirs):
+    runs = ("identification_act_s2a2", "identification_act_wo_spat")
+    for folder in [Path(a) for a in dirs] or [HERE / f"probe_{r}" for r in runs]:
+        run = folder.name.removeprefix("probe_")
+        d = json.loads((folder / "probe_asis.json").read_text())
+        t = np.load(folder / "trace_asis.npz")
         rise = np.array([e["max_rise_m"] for e in d["carry"]["episodes"]])
         rec = d["records"]
         succ = np.array([r["success"] for r in rec])
@@ -53,4 +56,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])
