@@ -12,6 +12,7 @@ between processes, so a second stage or a second run of the same shapes does not
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from pathlib import Path
@@ -340,12 +341,21 @@ def stage_train(cfg: RunConfig):
 
         def eval_fn(state, step):
             rates, lows, highs = [], [], []
-            for i in range(len(seeds)):
-                res = evaluator(tr.model(state, i), jax.random.key(10_000 + cfg.seed))
-                rates.append(res.success_rate)
-                lows.append(res.ci95[0])
-                highs.append(res.ci95[1])
-            return {"success_rate": rates, "ci_low": lows, "ci_high": highs}
+            # The rollout compiles at the first evaluation only (``_Evaluator``): the later
+            # ones log xla_compiles 0.
+            with CompileStats() as comp:
+                for i in range(len(seeds)):
+                    res = evaluator(tr.model(state, i), jax.random.key(10_000 + cfg.seed))
+                    rates.append(res.success_rate)
+                    lows.append(res.ci95[0])
+                    highs.append(res.ci95[1])
+            return {
+                "success_rate": rates,
+                "ci_low": lows,
+                "ci_high": highs,
+                "xla_compiles": comp.compiles,
+                "compile_seconds": comp.compile_seconds,
+            }
 
     tr = Trainer(
         pcfg,
@@ -565,25 +575,32 @@ def run(cfg: RunConfig) -> dict:
     )
     out: dict = {}
     t0 = time.perf_counter()
-    stage_times = {}
+    stage_times: dict[str, float] = {}
+    stage_comp: dict[str, dict] = {}
+
+    @contextlib.contextmanager
+    def timed(name):
+        """The stage's wall time and its own XLA compilation (inside the run's totals)."""
+        t = time.perf_counter()
+        with CompileStats() as sc:
+            yield
+        stage_times[name] = time.perf_counter() - t
+        stage_comp[name] = sc.as_dict()
+
     with CompileStats() as comp:
         if cfg.stage in ("collect", "all"):
-            t = time.perf_counter()
-            out["dataset"] = str(stage_collect(cfg))
-            stage_times["collect"] = time.perf_counter() - t
+            with timed("collect"):
+                out["dataset"] = str(stage_collect(cfg))
         if cfg.stage == "featurize":
-            t = time.perf_counter()
-            out["dataset"] = str(stage_featurize(cfg))
-            stage_times["featurize"] = time.perf_counter() - t
+            with timed("featurize"):
+                out["dataset"] = str(stage_featurize(cfg))
         if cfg.stage in ("train", "all"):
-            t = time.perf_counter()
-            result = stage_train(cfg)
-            out["train_steps"] = result.step if result is not None else cfg.steps
-            stage_times["train"] = time.perf_counter() - t
+            with timed("train"):
+                result = stage_train(cfg)
+                out["train_steps"] = result.step if result is not None else cfg.steps
         if cfg.stage in ("eval", "all"):
-            t = time.perf_counter()
-            out["eval"] = stage_eval(cfg)
-            stage_times["eval"] = time.perf_counter() - t
+            with timed("eval"):
+                out["eval"] = stage_eval(cfg)
         if cfg.stage == "analyze":
             from s2a2_jax import analyze
 
@@ -595,9 +612,14 @@ def run(cfg: RunConfig) -> dict:
     stage_times["total"] = time.perf_counter() - t0
     out["stage_seconds"] = stage_times
     out["compilation"] = comp.as_dict()
+    out["compilation_per_stage"] = stage_comp
     c.print(
         "stage wall-clock: "
-        + ", ".join(f"{k} {v:.1f} s" for k, v in stage_times.items())
+        + ", ".join(
+            f"{k} {v:.1f} s"
+            + (f" (compiling {stage_comp[k]['compile_seconds']:.1f} s)" if k in stage_comp else "")
+            for k, v in stage_times.items()
+        )
         + f"; XLA compiled {comp.compiles} programs in {comp.compile_seconds:.1f} s, "
         f"{comp.cache_hits} read from the compilation cache"
     )

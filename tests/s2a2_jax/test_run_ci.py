@@ -19,7 +19,9 @@ def test_ci_preset_end_to_end(tmp_path, ci_data_dir, capsys):
         "--out-dir",
         str(tmp_path / "runs"),
     ]
-    assert train.main(args) == 0
+    # Evaluated during training at steps 2 and 4, then by the eval stage: one rollout program
+    # (no video here; the video is the later evaluation's).
+    assert train.main(args + ["--eval-every", "2", "--video-episodes", "0"]) == 0
     # The default stage ran the collection stage first: it found the copied dataset complete
     # (whitespace dropped: the console wraps long lines).
     said = "".join(capsys.readouterr().out.split())
@@ -32,15 +34,20 @@ def test_ci_preset_end_to_end(tmp_path, ci_data_dir, capsys):
     assert ev["steps_per_episode"] == 60
     assert all(1 <= r["steps"] <= 60 for r in ev["episodes"][0]), ev["episodes"][0]
     assert 0.0 <= ev["success_rate_mean"] <= 1.0
-    for f in ("loss.png", "eval.mp4", "metrics.jsonl", "summary.json", "run_config.json"):
+    for f in ("loss.png", "metrics.jsonl", "summary.json", "run_config.json"):
         assert (run / f).is_file(), f
-    # The video has both the frames of the episodes and their microphone mix as sound.
-    from s2a2_jax import video
-
-    probe = video.probe(run / "eval.mp4")
-    assert probe["video"]["codec"] == "h264" and probe["video"]["frames"] > 2
-    assert probe["audio"]["channels"] == 1
-    assert abs(probe["audio"]["duration_s"] - probe["video"]["frames"] / 30) < 0.2
+    # The periodic evaluation compiles its rollout for the first evaluation only.
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if r["kind"] == "eval"]
+    assert [r["step"] for r in evals] == [2, 4], evals
+    assert evals[0]["xla_compiles"] >= 1 and evals[1]["xla_compiles"] == 0, evals
+    # Each stage's own compilation, inside the run's totals.
+    summary = json.loads((run / "summary.json").read_text())
+    per_stage = summary["compilation_per_stage"]
+    assert set(per_stage) == {"collect", "train", "eval"}, per_stage
+    assert per_stage["train"]["compiles"] > 0 and per_stage["eval"]["compiles"] > 0
+    for k in ("compiles", "cache_hits"):
+        assert sum(v[k] for v in per_stage.values()) == summary["compilation"][k], summary
     ds = json.loads((ci_data_dir / "localization_32px" / "dataset.json").read_text())
     assert len(ds["episodes"]) == 2 and ds["complete"]
     # A second run finds the dataset complete and resumes training from its last checkpoint.
@@ -48,13 +55,19 @@ def test_ci_preset_end_to_end(tmp_path, ci_data_dir, capsys):
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert max(steps) == 6
     # Evaluating by run name alone (the quick preset's defaults: 64 px, the quick policy) runs
-    # the run's own saved config: 32 px, the ci policy, with the episodes given. (The
-    # episodes' length and video count stay the first evaluation's, so its compiled rollout
-    # is reused from the compilation cache; other --eval-steps are read by the config test.)
+    # the run's own saved config: 32 px, the ci policy, with the episodes and video given
+    # (other --eval-steps are read by the config test).
     out = tmp_path / "runs"
     args = ["--stage", "eval", "--run-name", run.name, "--out-dir", str(out)]
-    given = ["--eval-episodes", "1"]
+    given = ["--eval-episodes", "1", "--video-episodes", "1"]
     assert train.main(args + given) == 0
+    # The video has both the frames of the episode and its microphone mix as sound.
+    from s2a2_jax import video
+
+    probe = video.probe(run / "eval.mp4")
+    assert probe["video"]["codec"] == "h264" and probe["video"]["frames"] > 2
+    assert probe["audio"]["channels"] == 1
+    assert abs(probe["audio"]["duration_s"] - probe["video"]["frames"] / 30) < 0.2
     ev = json.loads((run / "eval.json").read_text())
     assert ev["steps_per_episode"] == 60 and ev["episodes"][0][0]["steps"] <= 60
     assert (ev["task"], ev["policy"], ev["condition"]) == ("localization", "act", "s2a2")
