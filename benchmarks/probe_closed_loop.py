@@ -12,8 +12,8 @@ arrays, (N, T, ...)) at once, so a call stopped midway continues with the next v
 
 Variants: ``asis`` (the checkpoint's execution rule); ``snap`` (each finger target snapped to
 fully open or shut at the midpoint of its range, the rest as trained); ``k<coeff>`` (ACT's
-temporal ensembling with that coefficient); ``q<n>`` (no ensembling: execute ``n`` actions of
-each chunk).
+temporal ensembling with that coefficient); ``q<n>`` (execute ``n`` actions of each chunk; ACT:
+with no ensembling).
 
 ``--hold`` (vector-only ``oracle*`` conditions): for each variant, :func:`hold_counterfactual`
 on its trace, ``OUT/hold_<variant>.json``: at every episode's hold above a box, whether the
@@ -66,9 +66,12 @@ def variant_config(pcfg, name: str):
         return _Snapped(pcfg, scene.FINGER_MAX_M)
     if name.startswith("k") and hasattr(pcfg, "temporal_ensemble_coeff"):
         return dataclasses.replace(pcfg, temporal_ensemble_coeff=float(name[1:]))
-    if name.startswith("q") and hasattr(pcfg, "temporal_ensemble_coeff"):
-        return dataclasses.replace(pcfg, temporal_ensemble_coeff=None, n_action_steps=int(name[1:]))
-    raise ValueError(f"unknown variant {name!r}: asis, snap, k<coeff>, q<n> (ACT)")
+    if name.startswith("q") and name[1:].isdigit():
+        n = int(name[1:])
+        if hasattr(pcfg, "temporal_ensemble_coeff"):  # ACT: the ensembling off
+            return dataclasses.replace(pcfg, temporal_ensemble_coeff=None, n_action_steps=n)
+        return dataclasses.replace(pcfg, n_action_steps=n)
+    raise ValueError(f"unknown variant {name!r}: asis, snap, k<coeff> (ACT), q<n>")
 
 
 #: :func:`carry_summary`'s arrival above a box: the lifted target within this of its centre (m).

@@ -92,6 +92,23 @@ def test_variants_refuse_unknown_names():
         probe.variant_config(object(), "x")
 
 
+def test_q_variant_executes_more_of_each_chunk():
+    """``q<n>``: ACT with its ensembling off, a policy without one (VQ-BeT) as it is; a count
+    past the chunk is refused by the config's own check."""
+    import pytest
+
+    from policies.act import ACTConfig
+    from policies.vqbet import VQBeTConfig
+
+    vq = VQBeTConfig()
+    got = probe.variant_config(vq, "q15")
+    assert (got.n_action_steps, got.horizon, vq.n_action_steps) == (15, 15, 5)
+    act = probe.variant_config(ACTConfig(temporal_ensemble_coeff=0.1), "q10")
+    assert act.n_action_steps == 10 and act.temporal_ensemble_coeff is None
+    with pytest.raises(ValueError, match="n_action_steps"):
+        probe.variant_config(vq, "q16")
+
+
 def test_release_step_is_the_opening_after_the_grasp():
     act = np.zeros((30, 9), np.float32)
     act[:, 7] = scene.FINGER_MAX_M  # open at the start, as an episode begins
