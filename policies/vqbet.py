@@ -305,6 +305,12 @@ class VQBeTConfig(base.PolicyConfig):
                 gpt_heads=4,
                 head_hidden=512,
                 phases=(("vqvae", 2_000), ("policy", 18_000)),
+                # All 15 predicted actions executed, not the paper's 5: with 5, the chunk
+                # predicted from the still arm above the box puts the opening past the executed
+                # steps, and the next chunk, from the same input, does again; measured with the
+                # `oracle` condition (docs/learning.md): L&I 0/20 -> 19/20, localization
+                # 2/100 -> 99/100 on the same checkpoints.
+                n_action_steps=15,
             ),
             "tiny": dict(small, n_obs_steps=2),
             "ci": dict(small, n_obs_steps=1, gpt_layers=1, phases=(("vqvae", 50), ("policy", 50))),
