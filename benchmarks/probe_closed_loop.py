@@ -67,10 +67,9 @@ def variant_config(pcfg, name: str):
     if name.startswith("k") and hasattr(pcfg, "temporal_ensemble_coeff"):
         return dataclasses.replace(pcfg, temporal_ensemble_coeff=float(name[1:]))
     if name.startswith("q") and name[1:].isdigit():
-        n = int(name[1:])
-        if hasattr(pcfg, "temporal_ensemble_coeff"):  # ACT: the ensembling off
-            return dataclasses.replace(pcfg, temporal_ensemble_coeff=None, n_action_steps=n)
-        return dataclasses.replace(pcfg, n_action_steps=n)
+        # ACT: its ensembling off as well.
+        off = {"temporal_ensemble_coeff": None} if hasattr(pcfg, "temporal_ensemble_coeff") else {}
+        return dataclasses.replace(pcfg, n_action_steps=int(name[1:]), **off)
     raise ValueError(f"unknown variant {name!r}: asis, snap, k<coeff> (ACT), q<n>")
 
 

@@ -31,11 +31,10 @@ run="runs/${policy}_gpu/$name"
 work="$out/$name"
 mkdir -p "$work"
 left() { echo $(( limit - ($(date +%s) - t0) - ${1:-0} )); }
-if [[ ! -f "data/ladder_gpu/${task}_32px/dataset.json" ]]; then
-  timeout "$(left 30)" python3 train.py --stage collect --task "$task" --episodes "$episodes" \
-    --episode-steps 400 --image-size 32 --collect-batch 200 --data-dir data/ladder_gpu \
-    2>&1 | grep -v -i "warp\|it/s\|s/it" | tee -a "$work/collect.log" | tail -3
-fi
+# Resumable: a complete dataset is reported as such, a partial one (a cut call) is finished.
+timeout "$(left 30)" python3 train.py --stage collect --task "$task" --episodes "$episodes" \
+  --episode-steps 400 --image-size 32 --collect-batch 200 --data-dir data/ladder_gpu \
+  2>&1 | grep -v -i "warp\|it/s\|s/it" | tee -a "$work/collect.log" | tail -3
 timeout "$(left 10)" python3 train.py --stage train --task "$task" --policy "$policy" \
   --condition "$cond" --preset quick --steps "${STEPS:-20000}" --batch-size 32 \
   --episodes "$episodes" --image-size 32 --lr-schedule cosine --model.obs-noise "${NOISE:-0.1}" \
