@@ -40,6 +40,17 @@ case "$part" in
              --table.conditions s2a2 baseline wo_spec wo_spat) ;;
   *) echo "unknown part $part (localization, identification, li, all)"; exit 2 ;;
 esac
+# CONDITIONS="wo_spat baseline" runs only those cells of PART's task(s): two processes with
+# different CONDITIONS share one GPU (and one dataset, once collected) side by side.
+if [[ -n "${CONDITIONS:-}" ]]; then
+  read -r -a conds <<< "$CONDITIONS"
+  tasks=()
+  for ((i = 1; i < ${#grid[@]}; i++)); do
+    [[ "${grid[$i]}" == --table.conditions ]] && break
+    tasks+=("${grid[$i]}")
+  done
+  grid=(--table.tasks "${tasks[@]}" --table.conditions "${conds[@]}")
+fi
 timeout "$secs" python3 train.py --stage table "${BUDGET[@]}" --table.policies act "${grid[@]}" \
   --table.results-dir "$out/table" 2>&1 | grep -v -i "warp\|it/s\|s/it" | tail -80 \
   | tee "$out/table/log_$part.txt"
