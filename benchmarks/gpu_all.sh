@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Every GPU benchmark figure, on the offline GPU machine (see README.md here), in parts that
 # each fit one 10-minute device call.
-# Usage there (with .whl carried):  bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all]
+# Usage there (with .whl carried):  bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile]
 #   open:  expert success, collection, policy steps and export latency
 #   export: select_action latency of the exported torch programs
 #   speed: renderer, front-end, cameras and env throughput
+#   profile: ACT's paper-preset training step at batch 64 (fp32/TF32, bf16) traced and its ops
+#            ranked (benchmarks/trace_ops.py), and the front-end's faster MUSIC options timed
 # Each benchmark has its own time limit so one slow row cannot eat the others' budget.
 set -uo pipefail
 out="${1:-${OUT:-benchmarks/results}}"
@@ -29,4 +31,19 @@ if [[ $part == speed || $part == all ]]; then
   run 150 -m benchmarks.audio_frontend --out audio_frontend_gpu
   run 100 benchmarks/render_throughput.py --batches 256,1024,4096 --sizes 96x96,224x224
   run 200 benchmarks/env_throughput.py --batches 1,256,1024,4096
+fi
+if [[ $part == profile ]]; then
+  run 300 benchmarks/policy_step.py --preset paper --policies act --conditions s2a2 --batch 64 \
+    --dtype float32,bfloat16 --skip-infer --n-repeat 10 --trace-dir "$out/traces"
+  for d in "$out"/traces/*/; do
+    echo "== ops of $(basename "$d")"
+    python3 -m benchmarks.trace_ops "$d" --calls 3 --top 30 --json "$out/ops_$(basename "$d").json"
+  done
+  rm -rf "$out/traces"  # the raw traces are large; the ranked tables stay
+  for eig in jacobi subspace_iter; do
+    run 150 -m benchmarks.audio_frontend --batches 1024 --ref-updates 1 --music-eig "$eig" --no-real \
+      --out "audio_frontend_gpu_$eig"
+  done
+  run 150 benchmarks/audio_profile.py --batches 1024 --music-eig subspace_iter \
+    --out audio_profile_gpu_subspace_iter
 fi

@@ -78,7 +78,7 @@ def make_optimizer(cfg) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(o.grad_clip_norm), opt(o.lr, **kw))
 
 
-def bench_train(cfg, batch_size, n_repeat):
+def bench_train(cfg, batch_size, n_repeat, trace_dir=None):
     model = cfg.create(jax.random.key(0))
     graphdef, params, rest = base.split(model)
     opt = make_optimizer(cfg)
@@ -107,8 +107,17 @@ def bench_train(cfg, batch_size, n_repeat):
 
     t = time_fn(run, n_repeat=n_repeat, n_warmup=2)
     t["aot_compile_s"] = aot_s
+    if trace_dir is not None:
+        # Three warm steps under the profiler (ranked by `python -m benchmarks.trace_ops`).
+        with jax.profiler.trace(str(trace_dir)):
+            for _ in range(TRACED_CALLS):
+                jax.block_until_ready(run())
     n_params = base.count_params(params)
     return t, flops, n_params
+
+
+#: Steps recorded by ``--trace-dir`` (pass ``--calls 3`` to ``benchmarks.trace_ops``).
+TRACED_CALLS = 3
 
 
 def bench_infer(cfg, batch_size, n_repeat):
@@ -144,6 +153,13 @@ def main(argv=None):
     p.add_argument("--n-repeat", type=int, default=None, help="timed runs (GPU 20, CPU 3)")
     p.add_argument("--no-tf32", action="store_true", help="full-fp32 matmuls on the GPU")
     p.add_argument("--skip-infer", action="store_true")
+    p.add_argument(
+        "--trace-dir",
+        default=None,
+        help="also record a jax.profiler trace of 3 warm training steps of every row, in "
+        "TRACE_DIR/<policy>_<condition>_<dtype>_b<batch> (rank its ops with "
+        "python -m benchmarks.trace_ops DIR --calls 3)",
+    )
     a = p.parse_args(argv)
     gpu = jax.default_backend() == "gpu"
     preset = a.preset or ("paper" if gpu else "tiny")
@@ -194,7 +210,10 @@ def main(argv=None):
                     key = dict(policy=name, condition=cond, dtype=dtype, batch=b)
                     print(f"{name} {cond} {dtype} train batch {b}: compiling...", flush=True)
                     try:
-                        t, flops, n_params = bench_train(cfg, b, n_repeat)
+                        tdir = None
+                        if a.trace_dir:
+                            tdir = os.path.join(a.trace_dir, f"{name}_{cond}_{dtype}_b{b}")
+                        t, flops, n_params = bench_train(cfg, b, n_repeat, tdir)
                     except Exception as e:  # e.g. out of memory: record it, go on
                         failed("train", e, **key)
                         continue
