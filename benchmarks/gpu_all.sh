@@ -34,7 +34,7 @@ if [[ $part == speed || $part == all ]]; then
 fi
 if [[ $part == profile ]]; then
   run 300 benchmarks/policy_step.py --preset paper --policies act --conditions s2a2 --batch 64 \
-    --dtype float32,bfloat16 --skip-infer --n-repeat 10 --trace-dir "$out/traces"
+    --dtype "${PROFILE_DTYPES:-float32,bfloat16}" --skip-infer --n-repeat 10 --trace-dir "$out/traces"
   for d in "$out"/traces/*/; do
     echo "== ops of $(basename "$d")"
     python3 -m benchmarks.trace_ops "$d" --calls 3 --top 30 --json "$out/ops_$(basename "$d").json"
