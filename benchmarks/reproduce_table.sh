@@ -5,9 +5,8 @@
 #
 # PART: localization (ACT, s2a2 vs baseline), identification (ACT, all four conditions),
 # li (ACT, all four conditions) or all; CONDITIONS="wo_spat ..." keeps only those of its cells.
-# Every cell uses the same budget (BUDGET below: same
-# demonstrations, steps, resolution and 3 vmapped seeds for every condition; 100 evaluation
-# episodes per seed). Each finished cell's JSON lands in OUTDIR/table/cells/ at once and a later
+# Every cell uses the same budget (BUDGET below: same demonstrations, steps, resolution and 3
+# vmapped seeds for every condition; 100 evaluation episodes per seed). Each finished cell's JSON lands in OUTDIR/table/cells/ at once and a later
 # call skips it: copy OUTDIR/table back into ./results_in/ (or pass RESULTS_IN) before the next
 # call on a fresh machine and the campaign continues. SECONDS bounds the call (default 540).
 # Datasets and runs live in ./data/repro and ./runs/repro (ignored by git, so a warm machine keeps
