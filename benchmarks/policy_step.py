@@ -78,6 +78,10 @@ def make_optimizer(cfg) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(o.grad_clip_norm), opt(o.lr, **kw))
 
 
+#: Steps recorded by ``--trace-dir`` (pass ``--calls 3`` to ``benchmarks.trace_ops``).
+TRACED_CALLS = 3
+
+
 def bench_train(cfg, batch_size, n_repeat, trace_dir=None):
     model = cfg.create(jax.random.key(0))
     graphdef, params, rest = base.split(model)
@@ -114,10 +118,6 @@ def bench_train(cfg, batch_size, n_repeat, trace_dir=None):
                 jax.block_until_ready(run())
     n_params = base.count_params(params)
     return t, flops, n_params
-
-
-#: Steps recorded by ``--trace-dir`` (pass ``--calls 3`` to ``benchmarks.trace_ops``).
-TRACED_CALLS = 3
 
 
 def bench_infer(cfg, batch_size, n_repeat):

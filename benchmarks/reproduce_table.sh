@@ -33,24 +33,16 @@ BUDGET=(--preset quick --episodes "$EPISODES" --collect-batch "$EPISODES" --epis
         --model.temporal-ensemble-coeff "${ENSEMBLE:-0.1}" --resume
         --data-dir data/repro --out-dir runs/repro)
 case "$part" in
-  localization) grid=(--table.tasks localization --table.conditions s2a2 baseline) ;;
-  identification) grid=(--table.tasks identification --table.conditions s2a2 wo_spat wo_spec baseline) ;;
-  li) grid=(--table.tasks li --table.conditions s2a2 wo_spec wo_spat baseline) ;;
-  all) grid=(--table.tasks localization identification li
-             --table.conditions s2a2 baseline wo_spec wo_spat) ;;
+  localization) tasks=(localization); conds=(s2a2 baseline) ;;
+  identification) tasks=(identification); conds=(s2a2 wo_spat wo_spec baseline) ;;
+  li) tasks=(li); conds=(s2a2 wo_spec wo_spat baseline) ;;
+  all) tasks=(localization identification li); conds=(s2a2 baseline wo_spec wo_spat) ;;
   *) echo "unknown part $part (localization, identification, li, all)"; exit 2 ;;
 esac
 # CONDITIONS="wo_spat baseline" runs only those cells of PART's task(s): two processes with
 # different CONDITIONS share one GPU (and one dataset, once collected) side by side.
-if [[ -n "${CONDITIONS:-}" ]]; then
-  read -r -a conds <<< "$CONDITIONS"
-  tasks=()
-  for ((i = 1; i < ${#grid[@]}; i++)); do
-    [[ "${grid[$i]}" == --table.conditions ]] && break
-    tasks+=("${grid[$i]}")
-  done
-  grid=(--table.tasks "${tasks[@]}" --table.conditions "${conds[@]}")
-fi
+[[ -n "${CONDITIONS:-}" ]] && read -r -a conds <<< "$CONDITIONS"
+grid=(--table.tasks "${tasks[@]}" --table.conditions "${conds[@]}")
 timeout "$secs" python3 train.py --stage table "${BUDGET[@]}" --table.policies act "${grid[@]}" \
   --table.results-dir "$out/table" 2>&1 | grep -v -i "warp\|it/s\|s/it" | tail -80 \
   | tee "$out/table/log_$part.txt"

@@ -84,10 +84,10 @@ def pick_lanes(names: dict, lane: str | None = None) -> list[tuple[int, int]]:
     """The lanes to sum: ``lane`` when given (a thread-name substring), else the device's
     ``XLA Ops`` lanes, else its stream lanes (kernels), else every lane of a device process."""
     device = {k: v for k, v in names.items() if v[0].startswith("/device:")}
+    known = sorted({f"{p} / {t}" for p, t in names.values()})
     if lane is not None:
         chosen = [k for k, v in names.items() if lane.lower() in v[1].lower()]
         if not chosen:
-            known = sorted({f"{p} / {t}" for p, t in names.values()})
             raise ValueError(f"--lane {lane!r}: no lane of that name; the trace has: {known}")
         return chosen
     for want in ("xla ops", "stream"):
@@ -96,7 +96,6 @@ def pick_lanes(names: dict, lane: str | None = None) -> list[tuple[int, int]]:
             return chosen
     if device:
         return list(device)
-    known = sorted({f"{p} / {t}" for p, t in names.values()})
     raise ValueError(f"no device lanes in this trace (a CPU-only trace?); lanes: {known}")
 
 
