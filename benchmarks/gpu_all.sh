@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
 # Every GPU benchmark figure, on the offline GPU machine (see README.md here), in parts that
 # each fit one 10-minute device call.
-# Usage there (with .whl carried):  bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile]
+# Usage there (with .whl carried):
+#   bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile|stepgaps]
 #   open:  expert success, collection, policy steps and export latency
 #   export: select_action latency of the exported torch programs
 #   speed: renderer, front-end, cameras and env throughput
 #   profile: ACT's paper-preset training step at batch 64 (fp32/TF32, bf16) traced and its ops
-#            ranked (benchmarks/trace_ops.py), and the front-end's faster MUSIC options timed
+#            ranked (benchmarks/trace_ops.py), and the front-end's MUSIC options timed beside the
+#            default eigh
+#   stepgaps: the same ACT step three ways (about 8 minutes), each in its own process and
+#            folder: as it is, traced (its idle gaps by size); its optimizer on one flattened
+#            vector (--flat-optimizer), traced; XLA's command buffers (CUDA graphs) off
 # Each benchmark has its own time limit so one slow row cannot eat the others' budget.
 set -uo pipefail
 out="${1:-${OUT:-benchmarks/results}}"
@@ -40,10 +45,28 @@ if [[ $part == profile ]]; then
     python3 -m benchmarks.trace_ops "$d" --calls 3 --top 30 --json "$out/ops_$(basename "$d").json"
   done
   rm -rf "$out/traces"  # the raw traces are large; the ranked tables stay
-  for eig in jacobi subspace_iter; do
+  for eig in eigh jacobi subspace_iter; do
     run 150 -m benchmarks.audio_frontend --batches 1024 --ref-updates 1 --music-eig "$eig" --no-real \
       --out "audio_frontend_gpu_$eig"
   done
   run 150 benchmarks/audio_profile.py --batches 1024 --music-eig subspace_iter \
     --out audio_profile_gpu_subspace_iter
+fi
+if [[ $part == stepgaps ]]; then
+  step=(benchmarks/policy_step.py --preset paper --policies act --conditions s2a2 --batch 64
+        --dtype "${PROFILE_DTYPES:-float32,bfloat16}" --skip-infer --n-repeat 10)
+  ranked() {  # rank the traces under $1/traces into $1/ops_*.json, then drop the raw traces
+    for d in "$1"/traces/*/; do
+      echo "== ops of $(basename "$1")/$(basename "$d")"
+      python3 -m benchmarks.trace_ops "$d" --calls 3 --top 12 --json "$1/ops_$(basename "$d").json"
+    done
+    rm -rf "$1/traces"
+  }
+  S2A2_BENCH_DIR="$out/as_is" run 190 "${step[@]}" --trace-dir "$out/as_is/traces"
+  ranked "$out/as_is"
+  S2A2_BENCH_DIR="$out/flat_optimizer" run 190 "${step[@]}" --flat-optimizer \
+    --trace-dir "$out/flat_optimizer/traces"
+  ranked "$out/flat_optimizer"
+  XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" S2A2_BENCH_DIR="$out/no_command_buffers" \
+    run 170 "${step[@]}"
 fi

@@ -8,7 +8,10 @@ the compiled program; utilization = FLOPs / median time / the device's dense pea
 (H100 SXM: 989 TFLOP/s bf16, 495 TFLOP/s TF32; unknown devices: not reported). XLA counts a
 ``lax.scan``/while body once, so Diffusion's sampling FLOPs (a 100-step loop) are a per-step
 figure, not per chunk. ``compile_s`` in the JSON is the first call after an explicit AOT compile,
-whose own wall time is ``aot_compile_s``.
+whose own wall time is ``aot_compile_s``. ``median ms`` waits for each step before timing the
+next; ``pipelined ms`` (``pipelined_s``) dispatches ``n_repeat`` steps back to back and waits
+once, as a training loop does: where it is lower, the host's dispatch of a step was part of
+the median. ``XLA_FLAGS`` is recorded in the JSON (compare runs with and without a flag).
 
 Each row is printed as soon as it is measured and the results JSON is rewritten after every row
 (a run cut short keeps what it measured); a row that fails (e.g. out of memory) records its error
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import time
 
@@ -69,23 +73,26 @@ def flops_of(compiled) -> float | None:
     return float(f) if f is not None and f > 0 else None
 
 
-def make_optimizer(cfg) -> optax.GradientTransformation:
+def make_optimizer(cfg, flat: bool = False) -> optax.GradientTransformation:
+    """The policy's optimizer; ``flat``: the same updates on all parameters concatenated into
+    one vector (``optax.flatten``: a few large kernels instead of a few per parameter)."""
     o = cfg.optimizer
     opt = optax.adamw if o.name == "adamw" else optax.adam
     kw = dict(b1=o.betas[0], b2=o.betas[1], eps=o.eps)
     if o.name == "adamw":
         kw["weight_decay"] = o.weight_decay
-    return optax.chain(optax.clip_by_global_norm(o.grad_clip_norm), opt(o.lr, **kw))
+    tx = optax.chain(optax.clip_by_global_norm(o.grad_clip_norm), opt(o.lr, **kw))
+    return optax.flatten(tx) if flat else tx
 
 
 #: Steps recorded by ``--trace-dir`` (pass ``--calls 3`` to ``benchmarks.trace_ops``).
 TRACED_CALLS = 3
 
 
-def bench_train(cfg, batch_size, n_repeat, trace_dir=None):
+def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False):
     model = cfg.create(jax.random.key(0))
     graphdef, params, rest = base.split(model)
-    opt = make_optimizer(cfg)
+    opt = make_optimizer(cfg, flat_optimizer)
     opt_state = opt.init(params)
     batch = cfg.fake_batch(batch_size, jax.random.key(1))
     grad_fn = jax.value_and_grad(base.loss_fn, argnums=1, has_aux=True)
@@ -111,6 +118,9 @@ def bench_train(cfg, batch_size, n_repeat, trace_dir=None):
 
     t = time_fn(run, n_repeat=n_repeat, n_warmup=2)
     t["aot_compile_s"] = aot_s
+    # As a training loop runs them: steps dispatched back to back, one wait at the end, so the
+    # host's dispatch of a step overlaps the device's work on the one before.
+    t["pipelined_s"] = statistics.median(_pipelined(run, n_repeat) for _ in range(3))
     if trace_dir is not None:
         # Three warm steps under the profiler (ranked by `python -m benchmarks.trace_ops`).
         with jax.profiler.trace(str(trace_dir)):
@@ -118,6 +128,15 @@ def bench_train(cfg, batch_size, n_repeat, trace_dir=None):
                 jax.block_until_ready(run())
     n_params = base.count_params(params)
     return t, flops, n_params
+
+
+def _pipelined(run, n: int) -> float:
+    """Seconds per call of ``n`` calls of ``run`` dispatched without waiting in between."""
+    t0 = time.perf_counter()
+    for _ in range(n):
+        out = run()
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / n
 
 
 def bench_infer(cfg, batch_size, n_repeat):
@@ -154,6 +173,11 @@ def main(argv=None):
     p.add_argument("--no-tf32", action="store_true", help="full-fp32 matmuls on the GPU")
     p.add_argument("--skip-infer", action="store_true")
     p.add_argument(
+        "--flat-optimizer",
+        action="store_true",
+        help="run the optimizer on all parameters as one vector (optax.flatten; same updates)",
+    )
+    p.add_argument(
         "--trace-dir",
         default=None,
         help="also record a jax.profiler trace of 3 warm training steps of every row, in "
@@ -172,7 +196,13 @@ def main(argv=None):
     kind = jax.devices()[0].device_kind
 
     rows, results = [], []
-    payload = {"preset": preset, "tf32": not a.no_tf32, "results": results}
+    payload = {
+        "preset": preset,
+        "tf32": not a.no_tf32,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "flat_optimizer": a.flat_optimizer,
+        "results": results,
+    }
     columns = [
         "policy",
         "condition",
@@ -180,6 +210,7 @@ def main(argv=None):
         "what",
         "batch",
         "median ms",
+        "pipelined ms",
         "steps|actions /s",
         "TFLOP/call",
         "util",
@@ -213,7 +244,7 @@ def main(argv=None):
                         tdir = None
                         if a.trace_dir:
                             tdir = os.path.join(a.trace_dir, f"{name}_{cond}_{dtype}_b{b}")
-                        t, flops, n_params = bench_train(cfg, b, n_repeat, tdir)
+                        t, flops, n_params = bench_train(cfg, b, n_repeat, tdir, a.flat_optimizer)
                     except Exception as e:  # e.g. out of memory: record it, go on
                         failed("train", e, **key)
                         continue
@@ -229,6 +260,7 @@ def main(argv=None):
                             "train",
                             b,
                             ms,
+                            t["pipelined_s"] * 1e3,
                             1e3 / ms,
                             (flops or 0) / 1e12,
                             util or 0.0,
@@ -271,6 +303,7 @@ def main(argv=None):
                             "infer",
                             b,
                             ms,
+                            0.0,
                             1e3 / per_action,
                             (flops or 0) / 1e12,
                             util or 0.0,

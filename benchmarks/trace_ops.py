@@ -7,7 +7,10 @@ its ``.xplane.pb`` (``benchmarks/policy_step.py --trace-dir``, ``benchmarks/audi
 when the trace has one, else the CUDA stream lanes (one event per kernel). Each row gets a
 family (convolution, matmul, fusion, reduction, copy/transpose, collective, solver, other) from
 its name, so the table says at a glance whether a step is bound by its convolutions or by the
-many small elementwise kernels around them. Nothing here needs TensorBoard or xprof.
+many small elementwise kernels around them. Beside the busy time it measures the idle time
+between the lane's events (``gaps``: how many, and how long in all, by size), so a step whose
+wall time exceeds its kernels' time shows whether the difference is many short launch gaps
+between small kernels or a few long stalls. Nothing here needs TensorBoard or xprof.
 
 Usage::
 
@@ -117,6 +120,44 @@ def self_times(events: list[dict]) -> list[tuple[str, float]]:
     return [(n, max(t, 0.0)) for n, t in out]
 
 
+#: Upper edges (microseconds) of the idle-gap size classes; the last class is open.
+GAP_EDGES_US = (2.0, 5.0, 10.0, 50.0, 1000.0)
+
+
+def gap_table(events: list[dict], calls: int = 1) -> dict:
+    """The idle time of a set of lanes between their first event's start and last event's end:
+    the union of the events' intervals is taken (events on parallel lanes overlap), and each
+    gap between its pieces is put in a size class of :data:`GAP_EDGES_US`. Per call
+    (``calls``), like the op times; gaps between traced calls (the host's time between one
+    call's end and the next's dispatch) fall in the longest classes."""
+    spans = sorted((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0.0))) for e in events)
+    gaps: list[float] = []
+    if spans:
+        start, end = spans[0]
+        for ts, te in spans[1:]:
+            if ts > end:
+                gaps.append(ts - end)
+            end = max(end, te)
+        span = end - start
+    else:
+        span = 0.0
+    labels = [f"<{GAP_EDGES_US[0]:g}us"]
+    labels += [
+        f"{lo:g}-{hi:g}us" for lo, hi in zip(GAP_EDGES_US[:-1], GAP_EDGES_US[1:], strict=True)
+    ]
+    labels.append(f">{GAP_EDGES_US[-1]:g}us")
+    classes = {k: {"count_per_call": 0.0, "us_per_call": 0.0} for k in labels}
+    for g in gaps:
+        k = labels[sum(g >= e for e in GAP_EDGES_US)]
+        classes[k]["count_per_call"] += 1 / calls
+        classes[k]["us_per_call"] += g / calls
+    return {
+        "span_us_per_call": span / calls,
+        "idle_us_per_call": sum(gaps) / calls,
+        "classes": classes,
+    }
+
+
 def op_table(trace: dict, lane: str | None = None, calls: int = 1) -> dict:
     """Per-name self-time totals on the chosen lanes (``rows``, sorted by time, and their
     ``families``), times in microseconds per call."""
@@ -128,6 +169,7 @@ def op_table(trace: dict, lane: str | None = None, calls: int = 1) -> dict:
     for e in trace.get("traceEvents", []):
         if e.get("ph") == "X" and (e.get("pid"), e.get("tid")) in chosen:
             per_lane[(e["pid"], e["tid"])].append(e)
+    gaps = gap_table([e for ev in per_lane.values() for e in ev], calls)
     total = defaultdict(float)
     count = defaultdict(int)
     for events in per_lane.values():
@@ -153,6 +195,7 @@ def op_table(trace: dict, lane: str | None = None, calls: int = 1) -> dict:
         "calls": calls,
         "busy_us_per_call": busy / calls,
         "families": dict(sorted(fams.items(), key=lambda kv: -kv[1])),
+        "gaps": gaps,
         "rows": rows,
     }
 
@@ -167,6 +210,16 @@ def format_table(tab: dict, top: int = 25) -> str:
     ]
     for fam, us in tab["families"].items():
         out.append(f"{fam:<16} {us / 1e3:8.3f}  {us / busy if busy else 0:6.1%}")
+    gaps = tab.get("gaps")
+    if gaps:
+        out += [
+            "",
+            f"span {gaps['span_us_per_call'] / 1e3:.3f} ms per call, idle between events "
+            f"{gaps['idle_us_per_call'] / 1e3:.3f} ms",
+            "idle gaps        n/call   ms/call",
+        ]
+        for k, c in gaps["classes"].items():
+            out.append(f"{k:<14} {c['count_per_call']:8.1f}  {c['us_per_call'] / 1e3:8.3f}")
     out += ["", f"top {top} ops              ms/call   share   n/call  family"]
     for r in tab["rows"][:top]:
         name = r["name"] if len(r["name"]) <= 40 else r["name"][:37] + "..."

@@ -94,3 +94,23 @@ def test_refuses_what_it_cannot_rank(tmp_path, capsys):
     out = tmp_path / "ops.json"
     assert trace_ops.main([str(tmp_path), "--calls", "2", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["rows"][0]["name"] == "convolution.3"
+
+
+def test_idle_gaps_by_size_on_the_union_of_lanes(tmp_path):
+    _trace(tmp_path)
+    tab = trace_ops.op_table(trace_ops.load_events(tmp_path), calls=2)
+    # The op lane: each call busy from 0 to 750 of its 1,000; the one gap between the calls
+    # (250) is the only idle time, the nested op adds none.
+    g = tab["gaps"]
+    assert g["span_us_per_call"] == pytest.approx(875)
+    assert g["idle_us_per_call"] == pytest.approx(125)
+    assert g["classes"]["50-1000us"] == {"count_per_call": 0.5, "us_per_call": 125}
+    assert "idle between events 0.125 ms" in trace_ops.format_table(tab)
+    # Overlapping events (two lanes) leave no gap; each gap lands in its size class.
+    ev = lambda ts, te: {"ts": ts, "dur": te - ts}
+    g = trace_ops.gap_table([ev(0, 10), ev(11, 20), ev(25, 30), ev(28, 40), ev(2040, 2050)])
+    assert g["span_us_per_call"] == 2050
+    assert g["idle_us_per_call"] == pytest.approx(1 + 5 + 2000)
+    got = {k: c["count_per_call"] for k, c in g["classes"].items() if c["count_per_call"]}
+    assert got == {"<2us": 1, "5-10us": 1, ">1000us": 1}
+    assert trace_ops.gap_table([])["span_us_per_call"] == 0
