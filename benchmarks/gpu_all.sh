@@ -12,6 +12,7 @@
 #   stepgaps: the same ACT step three ways (about 8 minutes), each in its own process and
 #            folder: as it is, traced (its idle gaps by size); its optimizer on one flattened
 #            vector (--flat-optimizer), traced; XLA's command buffers (CUDA graphs) off
+#            (PROFILE_PRESET=tiny runs the same on a CPU, to check the script)
 # Each benchmark has its own time limit so one slow row cannot eat the others' budget.
 set -uo pipefail
 out="${1:-${OUT:-benchmarks/results}}"
@@ -53,7 +54,7 @@ if [[ $part == profile ]]; then
     --out audio_profile_gpu_subspace_iter
 fi
 if [[ $part == stepgaps ]]; then
-  step=(benchmarks/policy_step.py --preset paper --policies act --conditions s2a2 --batch 64
+  step=(benchmarks/policy_step.py --preset "${PROFILE_PRESET:-paper}" --policies act --conditions s2a2 --batch 64
         --dtype "${PROFILE_DTYPES:-float32,bfloat16}" --skip-infer --n-repeat 10)
   ranked() {  # rank the traces under $1/traces into $1/ops_*.json, then drop the raw traces
     for d in "$1"/traces/*/; do
