@@ -2,7 +2,7 @@
 # Every GPU benchmark figure, on the offline GPU machine (see README.md here), in parts that
 # each fit one 10-minute device call.
 # Usage there (with .whl carried):
-#   bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile|stepgaps]
+#   bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile|stepgaps|policies]
 #   open:  expert success, collection, policy steps and export latency
 #   export: select_action latency of the exported torch programs
 #   speed: renderer, front-end, cameras and env throughput
@@ -13,6 +13,10 @@
 #            folder: as it is, traced (its idle gaps by size); its optimizer on one flattened
 #            vector (--flat-optimizer), traced; XLA's command buffers (CUDA graphs) off
 #            (PROFILE_PRESET=tiny runs the same on a CPU, to check the script)
+#   policies: each policy of POLICIES (default all four; two fit one call) at the paper preset,
+#            both conditions, fp32/TF32 and bf16, training at batch 32 and inference at batch 8,
+#            in OUTDIR/<policy>/; with pi0 in POLICIES also pi0's training step with 3 vmapped
+#            seeds (its device memory; compiled, not run, if it does not fit)
 # Each benchmark has its own time limit so one slow row cannot eat the others' budget.
 set -uo pipefail
 out="${1:-${OUT:-benchmarks/results}}"
@@ -70,4 +74,16 @@ if [[ $part == stepgaps ]]; then
   ranked "$out/flat_optimizer"
   XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" S2A2_BENCH_DIR="$out/no_command_buffers" \
     run 170 "${step[@]}"
+fi
+if [[ $part == policies ]]; then
+  pols="${POLICIES:-act,diffusion,vqbet,pi0}"
+  for pol in ${pols//,/ }; do
+    S2A2_BENCH_DIR="$out/$pol" run 290 benchmarks/policy_step.py --preset "${PROFILE_PRESET:-paper}" \
+      --policies "$pol" --conditions baseline,s2a2 --batch 32 --infer-batch 8 \
+      --dtype "${PROFILE_DTYPES:-float32,bfloat16}" --n-repeat 10
+  done
+  if [[ ",$pols," == *,pi0,* ]]; then
+    S2A2_BENCH_DIR="$out/pi0_3seeds" run 200 benchmarks/policy_step.py --preset "${PROFILE_PRESET:-paper}" \
+      --policies pi0 --conditions s2a2 --batch 32 --dtype bfloat16 --skip-infer --n-seeds 3 --n-repeat 5
+  fi
 fi

@@ -12,6 +12,10 @@ whose own wall time is ``aot_compile_s``. ``median ms`` waits for each step befo
 next; ``pipelined ms`` (``pipelined_s``) dispatches ``n_repeat`` steps back to back and waits
 once, as a training loop does: where it is lower, the host's dispatch of a step was part of
 the median. ``XLA_FLAGS`` is recorded in the JSON (compare runs with and without a flag).
+``memory GB`` is the training program's device memory from XLA's buffer assignment (arguments,
+outputs and temporaries less the donated buffers reused); with ``--n-seeds 3`` the step trains
+3 vmapped seeds, as the trainer does, and a program larger than the device is compiled from
+abstract shapes and recorded with its memory, not run.
 
 Each row is printed as soon as it is measured and the results JSON is rewritten after every row
 (a run cut short keeps what it measured); a row that fails (e.g. out of memory) records its error
@@ -31,6 +35,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import sys
@@ -39,6 +44,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
 import policies  # noqa: E402
@@ -89,25 +95,74 @@ def make_optimizer(cfg, flat: bool = False) -> optax.GradientTransformation:
 TRACED_CALLS = 3
 
 
-def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False):
-    model = cfg.create(jax.random.key(0))
-    graphdef, params, rest = base.split(model)
+def memory_of(compiled) -> dict | None:
+    """The compiled program's device memory from XLA's buffer assignment: its arguments,
+    outputs and temporaries, less the donated arguments its outputs reuse (``total_bytes``)."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - some backends do not report
+        return None
+    if m is None:
+        return None
+    keys = ("argument", "output", "temp", "alias", "generated_code")
+    out = {f"{k}_bytes": int(getattr(m, f"{k}_size_in_bytes", 0) or 0) for k in keys}
+    out["total_bytes"] = (
+        out["argument_bytes"] + out["output_bytes"] + out["temp_bytes"] - out["alias_bytes"]
+    )
+    return out
+
+
+def device_memory_limit() -> int | None:
+    """Bytes the first device's allocator may use (None where the backend does not say)."""
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+    except Exception:  # noqa: BLE001
+        return None
+    return stats.get("bytes_limit")
+
+
+def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False, n_seeds=1):
+    """Times one training step; ``n_seeds`` > 1: the step of that many seeds vmapped over a
+    leading seed axis, as the trainer runs them. Returns ``(times, flops, n_params, memory)``;
+    ``times`` is None when the program's memory exceeds the device's (then only compiled,
+    from abstract shapes: nothing is allocated)."""
     opt = make_optimizer(cfg, flat_optimizer)
-    opt_state = opt.init(params)
-    batch = cfg.fake_batch(batch_size, jax.random.key(1))
     grad_fn = jax.value_and_grad(base.loss_fn, argnums=1, has_aux=True)
+    batch = cfg.fake_batch(batch_size, jax.random.key(1))
+    graph = {}
+
+    def init_one(key):
+        graph["def"], params, rest = base.split(cfg.create(key))
+        return params, rest, opt.init(params)
 
     def step(params, opt_state, rest, batch, key):
-        (loss, (_, rest)), grads = grad_fn(graphdef, params, rest, batch, key)
+        (loss, (_, rest)), grads = grad_fn(graph["def"], params, rest, batch, key)
         upd, opt_state = opt.update(grads, opt_state, params)
         return optax.apply_updates(params, upd), opt_state, rest, loss
 
-    jstep = jax.jit(step, donate_argnums=(0, 1, 2))
-    key = jax.random.key(2)
+    if n_seeds == 1:
+        params, rest, opt_state = init_one(jax.random.key(0))
+        key = jax.random.key(2)
+        jstep = jax.jit(step, donate_argnums=(0, 1, 2))
+        args = (params, opt_state, rest)
+    else:
+        seeds = jax.random.split(jax.random.key(0), n_seeds)
+        p_abs, r_abs, o_abs = jax.eval_shape(jax.vmap(init_one), seeds)
+        batch = jax.tree.map(lambda x: jnp.stack([x] * n_seeds), batch)
+        key = jax.random.split(jax.random.key(2), n_seeds)
+        jstep = jax.jit(jax.vmap(step), donate_argnums=(0, 1, 2))
+        args = (p_abs, o_abs, r_abs)
     t0 = time.perf_counter()
-    compiled = jstep.lower(params, opt_state, rest, batch, key).compile()
+    compiled = jstep.lower(*args, batch, key).compile()
     aot_s = time.perf_counter() - t0
     flops = flops_of(compiled)
+    memory = memory_of(compiled)
+    n_params = sum(math.prod(x.shape) for x in jax.tree.leaves(args[0])) // n_seeds
+    limit = device_memory_limit()
+    if memory and limit and memory["total_bytes"] > limit:
+        return None, flops, n_params, memory | {"device_limit_bytes": limit, "aot_compile_s": aot_s}
+    if n_seeds > 1:
+        params, rest, opt_state = jax.jit(jax.vmap(init_one))(seeds)
     state = {"p": params, "o": opt_state, "r": rest}
 
     def run():
@@ -126,8 +181,7 @@ def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False)
         with jax.profiler.trace(str(trace_dir)):
             for _ in range(TRACED_CALLS):
                 jax.block_until_ready(run())
-    n_params = base.count_params(params)
-    return t, flops, n_params
+    return t, flops, n_params, memory
 
 
 def _pipelined(run, n: int) -> float:
@@ -178,6 +232,13 @@ def main(argv=None):
         help="run the optimizer on all parameters as one vector (optax.flatten; same updates)",
     )
     p.add_argument(
+        "--n-seeds",
+        type=int,
+        default=1,
+        help="train this many seeds at once, vmapped over a seed axis as the trainer does (the "
+        "paper's 3); a program larger than the device's memory is compiled, not run",
+    )
+    p.add_argument(
         "--trace-dir",
         default=None,
         help="also record a jax.profiler trace of 3 warm training steps of every row, in "
@@ -185,6 +246,8 @@ def main(argv=None):
         "python -m benchmarks.trace_ops DIR --calls 3)",
     )
     a = p.parse_args(argv)
+    if a.n_seeds < 1:
+        p.error(f"--n-seeds must be an integer >= 1, got {a.n_seeds}")
     gpu = jax.default_backend() == "gpu"
     preset = a.preset or ("paper" if gpu else "tiny")
     train_batches = parse_batches(a.batch or ("8,64" if gpu else "4"))
@@ -201,6 +264,7 @@ def main(argv=None):
         "tf32": not a.no_tf32,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "flat_optimizer": a.flat_optimizer,
+        "n_seeds": a.n_seeds,
         "results": results,
     }
     columns = [
@@ -211,6 +275,7 @@ def main(argv=None):
         "batch",
         "median ms",
         "pipelined ms",
+        "memory GB",
         "steps|actions /s",
         "TFLOP/call",
         "util",
@@ -244,9 +309,24 @@ def main(argv=None):
                         tdir = None
                         if a.trace_dir:
                             tdir = os.path.join(a.trace_dir, f"{name}_{cond}_{dtype}_b{b}")
-                        t, flops, n_params = bench_train(cfg, b, n_repeat, tdir, a.flat_optimizer)
+                        t, flops, n_params, mem = bench_train(
+                            cfg, b, n_repeat, tdir, a.flat_optimizer, a.n_seeds
+                        )
                     except Exception as e:  # e.g. out of memory: record it, go on
                         failed("train", e, **key)
+                        continue
+                    gb = mem["total_bytes"] / 1e9 if mem else 0.0
+                    if t is None:
+                        msg = (
+                            f"{gb:.1f} GB of device memory needed (XLA's buffer assignment), "
+                            f"{mem['device_limit_bytes'] / 1e9:.1f} GB available: not run"
+                        )
+                        print(f"{name} {cond} {dtype} train batch {b}: {msg}", flush=True)
+                        results.append(
+                            dict(**key, kind="train", n_seeds=a.n_seeds, n_params=n_params,
+                                 flops=flops, memory=mem, error=msg)
+                        )  # fmt: skip
+                        write_json("policy_step", payload)
                         continue
                     ms = t["median_s"] * 1e3
                     util = flops / t["median_s"] / (peak * 1e12) if flops and peak else None
@@ -261,6 +341,7 @@ def main(argv=None):
                             b,
                             ms,
                             t["pipelined_s"] * 1e3,
+                            gb,
                             1e3 / ms,
                             (flops or 0) / 1e12,
                             util or 0.0,
@@ -272,7 +353,9 @@ def main(argv=None):
                             dtype=dtype,
                             kind="train",
                             batch=b,
+                            n_seeds=a.n_seeds,
                             n_params=n_params,
+                            memory=mem,
                             flops=flops,
                             utilization=util,
                             lerobot_ms=ref,
@@ -303,6 +386,7 @@ def main(argv=None):
                             "infer",
                             b,
                             ms,
+                            0.0,
                             0.0,
                             1e3 / per_action,
                             (flops or 0) / 1e12,
