@@ -26,6 +26,13 @@ source benchmarks/device_env.sh
 export S2A2_BENCH_DIR="$out"
 nvidia-smi --query-gpu=name,memory.total --format=csv
 run() { local t=$1; shift; echo "== $*"; timeout "$t" python3 "$@" 2>&1 | grep -v -i "warp" | tail -40; }
+ranked() {  # rank the traces under $1/traces into $1/ops_*.json; the raw traces are large: dropped
+  for d in "$1"/traces/*/; do
+    echo "== ops of $(basename "$1")/$(basename "$d")"
+    python3 -m benchmarks.trace_ops "$d" --calls 3 --top 30 --json "$1/ops_$(basename "$d").json"
+  done
+  rm -rf "$1/traces"
+}
 if [[ $part == open || $part == all ]]; then
   run 270 benchmarks/expert_success.py --episodes 200 --batch 200 --mode vmap --n-steps 700 --c-replays 8
   run 180 benchmarks/collect.py --batches 64,256 --size 224 --loader-episodes 4
@@ -45,11 +52,7 @@ fi
 if [[ $part == profile ]]; then
   run 300 benchmarks/policy_step.py --preset paper --policies act --conditions s2a2 --batch 64 \
     --dtype "${PROFILE_DTYPES:-float32,bfloat16}" --skip-infer --n-repeat 10 --trace-dir "$out/traces"
-  for d in "$out"/traces/*/; do
-    echo "== ops of $(basename "$d")"
-    python3 -m benchmarks.trace_ops "$d" --calls 3 --top 30 --json "$out/ops_$(basename "$d").json"
-  done
-  rm -rf "$out/traces"  # the raw traces are large; the ranked tables stay
+  ranked "$out"
   for eig in eigh jacobi subspace_iter; do
     run 150 -m benchmarks.audio_frontend --batches 1024 --ref-updates 1 --music-eig "$eig" --no-real \
       --out "audio_frontend_gpu_$eig"
@@ -60,13 +63,6 @@ fi
 if [[ $part == stepgaps ]]; then
   step=(benchmarks/policy_step.py --preset "${PROFILE_PRESET:-paper}" --policies act --conditions s2a2 --batch 64
         --dtype "${PROFILE_DTYPES:-float32,bfloat16}" --skip-infer --n-repeat 10)
-  ranked() {  # rank the traces under $1/traces into $1/ops_*.json, then drop the raw traces
-    for d in "$1"/traces/*/; do
-      echo "== ops of $(basename "$1")/$(basename "$d")"
-      python3 -m benchmarks.trace_ops "$d" --calls 3 --top 12 --json "$1/ops_$(basename "$d").json"
-    done
-    rm -rf "$1/traces"
-  }
   S2A2_BENCH_DIR="$out/as_is" run 190 "${step[@]}" --trace-dir "$out/as_is/traces"
   ranked "$out/as_is"
   S2A2_BENCH_DIR="$out/flat_optimizer" run 190 "${step[@]}" --flat-optimizer \

@@ -35,7 +35,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import statistics
 import sys
@@ -157,10 +156,10 @@ def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False,
     aot_s = time.perf_counter() - t0
     flops = flops_of(compiled)
     memory = memory_of(compiled)
-    n_params = sum(math.prod(x.shape) for x in jax.tree.leaves(args[0])) // n_seeds
+    n_params = base.count_params(args[0]) // n_seeds
     limit = device_memory_limit()
     if memory and limit and memory["total_bytes"] > limit:
-        return None, flops, n_params, memory | {"device_limit_bytes": limit, "aot_compile_s": aot_s}
+        return None, flops, n_params, memory | {"device_limit_bytes": limit}
     if n_seeds > 1:
         params, rest, opt_state = jax.jit(jax.vmap(init_one))(seeds)
     state = {"p": params, "o": opt_state, "r": rest}
@@ -291,10 +290,11 @@ def main(argv=None):
         print("  ".join(cells), flush=True)
         write_json("policy_step", payload)
 
-    def failed(what, e, **key):
-        msg = f"{type(e).__name__}: {e}"[:400]
+    def failed(what, msg, extra=None, **key):
+        """Prints and records a row that was not measured (its error, and ``extra`` facts)."""
+        msg = msg[:400]
         print(f"{' '.join(str(v) for v in key.values())} {what}: failed: {msg}", flush=True)
-        results.append(dict(**key, kind=what, error=msg))
+        results.append(dict(**key, kind=what, error=msg, **(extra or {})))
         write_json("policy_step", payload)
 
     for name in [n for n in a.policies.split(",") if n]:
@@ -313,20 +313,18 @@ def main(argv=None):
                             cfg, b, n_repeat, tdir, a.flat_optimizer, a.n_seeds
                         )
                     except Exception as e:  # e.g. out of memory: record it, go on
-                        failed("train", e, **key)
+                        failed("train", f"{type(e).__name__}: {e}", **key)
                         continue
                     gb = mem["total_bytes"] / 1e9 if mem else 0.0
                     if t is None:
-                        msg = (
-                            f"{gb:.1f} GB of device memory needed (XLA's buffer assignment), "
-                            f"{mem['device_limit_bytes'] / 1e9:.1f} GB available: not run"
+                        need, have = gb, mem["device_limit_bytes"] / 1e9
+                        failed(
+                            "train",
+                            f"{need:.1f} GB of device memory needed (XLA's buffer assignment), "
+                            f"{have:.1f} GB available: not run",
+                            dict(n_seeds=a.n_seeds, n_params=n_params, flops=flops, memory=mem),
+                            **key,
                         )
-                        print(f"{name} {cond} {dtype} train batch {b}: {msg}", flush=True)
-                        results.append(
-                            dict(**key, kind="train", n_seeds=a.n_seeds, n_params=n_params,
-                                 flops=flops, memory=mem, error=msg)
-                        )  # fmt: skip
-                        write_json("policy_step", payload)
                         continue
                     ms = t["median_s"] * 1e3
                     util = flops / t["median_s"] / (peak * 1e12) if flops and peak else None
@@ -371,7 +369,7 @@ def main(argv=None):
                     try:
                         t, flops = bench_infer(cfg, b, n_repeat)
                     except Exception as e:  # e.g. out of memory: record it, go on
-                        failed("infer", e, **key)
+                        failed("infer", f"{type(e).__name__}: {e}", **key)
                         continue
                     ms = t["median_s"] * 1e3
                     per_action = ms / cfg.n_action_steps
