@@ -69,7 +69,7 @@ AFTER_TRAIN: tuple[str, ...] = ("eval", "analyze", "export")
 #: the run's saved config.
 SAFE_AFTER_TRAIN = frozenset(
     "stage data_dir out_dir run_name resume overwrite eval_episodes eval_steps video_episodes "
-    "export_dir setup table sweep".split()
+    "export_dir setup table sweep shard_params".split()
 )
 
 #: Paper (Appendix, simulation setup): demonstrations and training steps per task.
@@ -292,6 +292,11 @@ class RunConfig:
     """Continue the run in run_name from its latest checkpoint."""
     overwrite: bool = False
     """Start the run in run_name afresh, deleting its checkpoints (else a finished run is kept)."""
+    shard_params: bool = False
+    """Split the large arrays of the parameters and optimizer state over the devices (FSDP-style)
+    instead of a full copy on each, for a policy whose seeds do not fit one device (the pi0-style
+    policy at the paper preset needs 131 GB for 3 seeds before activations). The same results;
+    a checkpoint restores under either layout."""
     video_episodes: Annotated[int | None, _flag("video_episodes", "INT")] = None
     """Evaluation episodes written to the run's video (0 to skip)."""
     export_dir: str = ""

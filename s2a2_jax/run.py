@@ -371,6 +371,7 @@ def stage_train(cfg: RunConfig):
         overwrite=cfg.overwrite,
         extra_meta={"frontend": frontend_record.of_dataset(ds.meta)},
         batch_per_seed=len(seeds) > 1,
+        shard_params=cfg.shard_params,
     )
     workspace.console().print(
         f"[bold]train[/] {cfg.policy} ({cfg.policy_preset}) / {cfg.condition} on {cfg.task}: "

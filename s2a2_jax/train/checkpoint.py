@@ -251,17 +251,20 @@ def restore_train_state(
         step: the checkpoint's step.
         abstract_state: shapes and dtypes of the :class:`TrainState` (seed axis included).
         abstract_opt: shapes and dtypes of the optimizer state.
-        sharding: the sharding every restored array gets (replicated over the data mesh).
+        sharding: the sharding every restored array gets (replicated over the data mesh), or
+            a function ``shape -> sharding`` giving each array its own (sharded state); the
+            checkpoint may have been written under another sharding or device count.
 
     Returns:
         ``(state, opt_state)``; ``state.step`` is ``step`` and ``state.nonfinite_step`` -1 for
         every seed.
     """
     ocp = _ocp()
+    sharding_of = sharding if callable(sharding) else (lambda _shape: sharding)
 
     def target(tree):
         tree = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding_of(x.shape)), tree
         )
         restore_args = ocp.checkpoint_utils.construct_restore_args(tree)
         return ocp.args.PyTreeRestore(item=tree, restore_args=restore_args)
@@ -276,8 +279,8 @@ def restore_train_state(
     state = TrainState(
         params=_fill(abstract_state.params, restored["model"]["params"]),
         rest=_fill(abstract_state.rest, restored["model"].get("rest", {})),
-        step=jax.device_put(np.full((n_seeds,), step, np.int32), sharding),
-        nonfinite_step=jax.device_put(np.full((n_seeds,), -1, np.int32), sharding),
+        step=jax.device_put(np.full((n_seeds,), step, np.int32), sharding_of((n_seeds,))),
+        nonfinite_step=jax.device_put(np.full((n_seeds,), -1, np.int32), sharding_of((n_seeds,))),
     )
     return state, restored["opt"]
 

@@ -1,9 +1,14 @@
 """Device layout of training: multi-host start-up, the ``("data",)`` mesh, and batch sharding.
 
-Parameters and optimizer state are replicated over the mesh; the batch is split along its batch
-axis (axis 0, or axis 1 when batches carry a leading seed axis), so XLA inserts the gradient
-all-reduce. In a multi-process run each process feeds its own ``B / n_processes`` slice of the
-global batch.
+By default parameters and optimizer state are replicated over the mesh; the batch is split along
+its batch axis (axis 0, or axis 1 when batches carry a leading seed axis), so XLA inserts the
+gradient all-reduce. In a multi-process run each process feeds its own ``B / n_processes`` slice
+of the global batch.
+
+Sharded state (FSDP-style, :func:`state_shardings` with ``shard=True``): every large array of
+the parameters and the optimizer state is split over the ``"data"`` axis along one of its
+dimensions, so each device keeps ``1 / n_devices`` of it; XLA gathers a parameter where the step
+uses it and reduce-scatters its gradient. The result of a step is the same as replicated.
 """
 
 from __future__ import annotations
@@ -65,6 +70,52 @@ def make_mesh(devices: Sequence[jax.Device] | None = None) -> Mesh:
 def replicated(mesh: Mesh) -> NamedSharding:
     """The sharding of parameters, optimizer state and keys: a full copy on every device."""
     return NamedSharding(mesh, P())
+
+
+FSDP_MIN_ELEMENTS = 2**14
+"""Arrays with fewer elements per seed than this stay replicated when the state is sharded
+(biases, norms, counters: splitting them saves little and costs one collective each)."""
+
+
+def fsdp_axis(shape: Sequence[int], n_devices: int, *, skip: int = 1) -> int | None:
+    """The axis of an array of ``shape`` that sharded state splits over ``n_devices``.
+
+    The largest axis at or after ``skip`` (the seed axis is never split) whose length divides
+    by ``n_devices`` (the first of equal ones); None (replicate) when there is one device, the
+    array has fewer than :data:`FSDP_MIN_ELEMENTS` elements past ``skip``, or no axis divides.
+    """
+    dims = [int(d) for d in shape[skip:]]
+    if n_devices <= 1 or not dims or int(np.prod(dims)) < FSDP_MIN_ELEMENTS:
+        return None
+    best = None
+    for i, d in enumerate(dims):
+        if d % n_devices == 0 and (best is None or d > dims[best]):
+            best = i
+    return None if best is None else best + skip
+
+
+def state_shardings(mesh: Mesh, tree: Any, *, shard: bool, skip: int = 1) -> Any:
+    """The sharding of every leaf of ``tree`` (arrays or ``jax.ShapeDtypeStruct``\\ s):
+    replicated, or with ``shard`` split over ``"data"`` along :func:`fsdp_axis`. ``skip`` leading
+    axes (the seed axis) are never split."""
+    n = mesh.devices.size
+
+    def one(x):
+        axis = fsdp_axis(np.shape(x), n, skip=skip) if shard else None
+        if axis is None:
+            return NamedSharding(mesh, P())
+        return NamedSharding(mesh, P(*([None] * axis), "data"))
+
+    return jax.tree.map(one, tree)
+
+
+def bytes_per_device(tree: Any, shardings: Any) -> int:
+    """Bytes that one device holds of ``tree`` (arrays or ``jax.ShapeDtypeStruct``\\ s) placed
+    with ``shardings`` (a tree of the same structure, as from :func:`state_shardings`)."""
+    total = 0
+    for x, s in zip(jax.tree.leaves(tree), jax.tree.leaves(shardings), strict=True):
+        total += int(np.prod(s.shard_shape(tuple(np.shape(x))))) * np.dtype(x.dtype).itemsize
+    return total
 
 
 def batch_sharding(mesh: Mesh, per_seed: bool = False) -> NamedSharding:

@@ -10,6 +10,10 @@ Conventions:
   host-to-device copy; the seeds differ in initialization and in every random draw of the loss).
   With ``batch_per_seed=True`` the iterator yields arrays with a leading seed axis
   ``(S, B, ...)`` and each seed trains on its own data order.
+* ``shard_params=True`` splits the large arrays of the parameters and optimizer state over the
+  mesh (FSDP-style, :func:`s2a2_jax.train.mesh.state_shardings`): each device holds
+  ``1 / n_devices`` of them, for a policy whose seeds do not fit one device; the steps compute
+  the same values as replicated. Checkpoints restore under either layout.
 * Step numbers count completed optimizer steps: checkpoint ``N`` holds the state after ``N``
   steps, and "step N" in an error message is the N-th step (1-based).
 * Phases (VQ-BeT): ``cfg.phases = ((name, steps), ...)`` run in order, each with a fresh
@@ -46,7 +50,14 @@ from flax import nnx
 
 from s2a2_jax.train import checkpoint as ckpt_lib
 from s2a2_jax.train.configio import config_to_dict
-from s2a2_jax.train.mesh import batch_sharding, init_distributed, make_mesh, replicated, shard_batch
+from s2a2_jax.train.mesh import (
+    batch_sharding,
+    init_distributed,
+    make_mesh,
+    replicated,
+    shard_batch,
+    state_shardings,
+)
 from s2a2_jax.train.metrics import MetricsLogger, progress_bar
 from s2a2_jax.train.optim import lr_schedule, make_optimizer, masked_optimizer, optimizer_preset
 from s2a2_jax.train.step import (
@@ -192,6 +203,7 @@ class Trainer:
         normalize: bool | None = None,
         batch_per_seed: bool = False,
         devices: Sequence[jax.Device] | None = None,
+        shard_params: bool = False,
         lr_scale: float = 1.0,
         grad_clip_norm: float | None = -1.0,
         phases: Sequence[Any] | None = None,
@@ -227,6 +239,7 @@ class Trainer:
         self.normalize = has_stats if normalize is None else bool(normalize)
         self.batch_per_seed = batch_per_seed
         self.mesh = make_mesh(devices)
+        self.shard_params = bool(shard_params)
         self.lr_scale = lr_scale
         self.grad_clip_norm = grad_clip_norm
         self.progress = progress
@@ -282,6 +295,7 @@ class Trainer:
             tuple(self.mesh.devices.flat),
             self.normalize,
             self.batch_per_seed,
+            self.shard_params,
             self.lr_scale,
             self.grad_clip_norm,
             self.phases,
@@ -299,7 +313,8 @@ class Trainer:
         return fn
 
     def init(self) -> TrainState:
-        """The step-0 state of every seed (seed axis, replicated over the mesh).
+        """The step-0 state of every seed (seed axis; replicated over the mesh, or split with
+        ``shard_params``).
 
         Single process: each seed's model is created eagerly and the states are stacked (on
         CPU this costs less than compiling the initializer; the values match ``cfg.create``).
@@ -314,16 +329,54 @@ class Trainer:
         if jax.process_count() == 1:
             states = [one(k) for k in self.init_keys]
             stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
-            return jax.device_put(stacked, self._repl)
-        build = lambda: jax.jit(jax.vmap(one), out_shardings=self._repl)
+            return jax.device_put(stacked, self._sharding_of(stacked))
+        build = lambda: jax.jit(
+            jax.vmap(one), out_shardings=self._sharding_of(self._abstract_state())
+        )
         return self._cached(build, "init")(self.init_keys)
+
+    def layout(self, num_steps: int = 1, phase_index: int = 0) -> dict[str, Any]:
+        """Where the training state lives, from shapes alone (nothing allocated): the abstract
+        ``state`` and ``opt_state`` (seed axis first) of phase ``phase_index`` of a
+        ``num_steps`` run, their shardings over this Trainer's mesh (``state_sharding``,
+        ``opt_sharding``) and the batch's (``batch_sharding``)."""
+        state, opt = self._abstract_state(), self._abstract_opt(phase_index, num_steps)
+        return {
+            "state": state,
+            "opt_state": opt,
+            "state_sharding": self._sharding_of(state),
+            "opt_sharding": self._sharding_of(opt),
+            "batch_sharding": self._batch_sharding,
+        }
+
+    def step_fn(self, num_steps: int = 1, phase_index: int = 0) -> Callable:
+        """The jitted multi-seed step ``(state, opt_state, batch, keys) -> (state, opt_state,
+        metrics)`` that :meth:`fit` runs in phase ``phase_index`` (for ``.lower`` /
+        ``.compile`` from :meth:`layout`'s abstract shapes)."""
+        return self._step_fn(phase_index, num_steps)
+
+    def _abstract_state(self) -> TrainState:
+        return abstract_seed_state(self._abs_params, self._abs_rest, self.n_seeds)
+
+    def _sharding_of(self, tree: Any) -> Any:
+        """The sharding of each leaf of ``tree`` (seed axis first): replicated, or split over
+        the mesh with ``shard_params``."""
+        return state_shardings(self.mesh, tree, shard=self.shard_params)
+
+    def _leaf_sharding(self, shape: tuple[int, ...]) -> Any:
+        return self._sharding_of(jax.ShapeDtypeStruct(shape, jnp.float32))
+
+    def _abstract_opt(self, phase_index: int, num_steps: int) -> Any:
+        tx, _, _ = self._tx(phase_index, num_steps)
+        return jax.eval_shape(jax.vmap(tx.init), self._abstract_state().params)
 
     def init_opt(self, state: TrainState, phase_index: int = 0, num_steps: int = 1):
         """Fresh optimizer state (seed axis) for phase ``phase_index`` of a ``num_steps`` run."""
 
         def build():
             tx, _, _ = self._tx(phase_index, num_steps)
-            return jax.jit(jax.vmap(tx.init), out_shardings=self._repl)
+            out = self._sharding_of(self._abstract_opt(phase_index, num_steps))
+            return jax.jit(jax.vmap(tx.init), out_shardings=out)
 
         return self._cached(build, "opt", self._schedule_key(phase_index, num_steps))(state.params)
 
@@ -346,11 +399,13 @@ class Trainer:
             multi = make_multi_seed_step(
                 one, n_seeds=self.n_seeds, per_seed_batch=self.batch_per_seed
             )
+            state_sh = self._sharding_of(self._abstract_state())
+            opt_sh = self._sharding_of(self._abstract_opt(phase_index, num_steps))
             return jax.jit(
                 multi,
                 donate_argnums=(0, 1),
-                in_shardings=(self._repl, self._repl, self._batch_sharding, self._repl),
-                out_shardings=(self._repl, self._repl, self._repl),
+                in_shardings=(state_sh, opt_sh, self._batch_sharding, self._repl),
+                out_shardings=(state_sh, opt_sh, self._repl),
             )
 
         schedule = self._schedule_key(phase_index, num_steps)
@@ -409,14 +464,14 @@ class Trainer:
             num_steps=num_steps,
         )
         phase = int(meta.get("phase", 0))
-        abstract_state = abstract_seed_state(self._abs_params, self._abs_rest, self.n_seeds)
+        abstract_state = self._abstract_state()
         abstract_opt = jax.eval_shape(lambda s: self.init_opt(s, phase, num_steps), abstract_state)
         state, opt_state = ckpt_lib.restore_train_state(
             mgr,
             step,
             abstract_state=abstract_state,
             abstract_opt=abstract_opt,
-            sharding=self._repl,
+            sharding=self._leaf_sharding,
         )
         return state, opt_state, meta
 
