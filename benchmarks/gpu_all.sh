@@ -2,7 +2,7 @@
 # Every GPU benchmark figure, on the offline GPU machine (see README.md here), in parts that
 # each fit one 10-minute device call.
 # Usage there (with .whl carried):
-#   bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile|stepgaps|policies]
+#   bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile|stepgaps|policies|pi0]
 #   open:  expert success, collection, policy steps and export latency
 #   export: select_action latency of the exported torch programs
 #   speed: renderer, front-end, cameras and env throughput
@@ -13,10 +13,15 @@
 #            folder: as it is, traced (its idle gaps by size); its optimizer on one flattened
 #            vector (--flat-optimizer), traced; XLA's command buffers (CUDA graphs) off
 #            (PROFILE_PRESET=tiny runs the same on a CPU, to check the script)
-#   policies: each policy of POLICIES (default all four; two fit one call) at the paper preset,
-#            both conditions, fp32/TF32 and bf16, training at batch 32 and inference at batch 8,
-#            in OUTDIR/<policy>/; with pi0 in POLICIES also pi0's training step with 3 vmapped
-#            seeds (its device memory; compiled, not run, if it does not fit)
+#   policies: the policies of POLICIES (required, e.g. POLICIES=vqbet; one per call) at the paper
+#            preset, each condition of CONDITIONS (default "s2a2 baseline") in its own process,
+#            fp32/TF32 and bf16, training at batch 32 and inference at batch 8, in
+#            OUTDIR/<policy>_<condition>/
+#   pi0:     the pi0-style policy at the paper preset, s2a2, the rows of PI0_ROWS (default
+#            "bfloat16 seeds3 float32"), one process of up to 280 s each: bf16 and fp32 training
+#            and inference, and seeds3 its bf16 step with 3 vmapped seeds (its device memory;
+#            compiled, not run, if it does not fit). Two calls: PI0_ROWS="bfloat16 seeds3",
+#            then PI0_ROWS=float32
 # Each benchmark has its own time limit so one slow row cannot eat the others' budget.
 set -uo pipefail
 out="${1:-${OUT:-benchmarks/results}}"
@@ -72,14 +77,30 @@ if [[ $part == stepgaps ]]; then
     run 170 "${step[@]}"
 fi
 if [[ $part == policies ]]; then
-  pols="${POLICIES:-act,diffusion,vqbet,pi0}"
-  for pol in ${pols//,/ }; do
-    S2A2_BENCH_DIR="$out/$pol" run 290 benchmarks/policy_step.py --preset "${PROFILE_PRESET:-paper}" \
-      --policies "$pol" --conditions baseline,s2a2 --batch 32 --infer-batch 8 \
-      --dtype "${PROFILE_DTYPES:-float32,bfloat16}" --n-repeat 10
+  [[ -n ${POLICIES:-} ]] || { echo "policies: set POLICIES, e.g. POLICIES=vqbet" >&2; exit 2; }
+  # One (policy, condition) per process: at the paper preset one training program compiles in
+  # 37-87 s on an H200, so a process of both conditions (8 programs) outlived its limit.
+  for pol in ${POLICIES//,/ }; do
+    for cond in ${CONDITIONS:-s2a2 baseline}; do
+      S2A2_BENCH_DIR="$out/${pol}_$cond" run 280 benchmarks/policy_step.py \
+        --preset "${PROFILE_PRESET:-paper}" --policies "$pol" --conditions "$cond" --batch 32 \
+        --infer-batch 8 --dtype "${PROFILE_DTYPES:-float32,bfloat16}" --n-repeat 10
+    done
   done
-  if [[ ",$pols," == *,pi0,* ]]; then
-    S2A2_BENCH_DIR="$out/pi0_3seeds" run 200 benchmarks/policy_step.py --preset "${PROFILE_PRESET:-paper}" \
-      --policies pi0 --conditions s2a2 --batch 32 --dtype bfloat16 --skip-infer --n-seeds 3 --n-repeat 5
-  fi
+fi
+if [[ $part == pi0 ]]; then
+  # the pi0-style policy's paper-preset step did not compile in 230 s: one process per row
+  for row in ${PI0_ROWS:-bfloat16 seeds3 float32}; do
+    case $row in
+      bfloat16|float32)
+        S2A2_BENCH_DIR="$out/pi0_$row" run 280 benchmarks/policy_step.py \
+          --preset "${PROFILE_PRESET:-paper}" --policies pi0 --conditions s2a2 --batch 32 \
+          --infer-batch 8 --dtype "$row" --n-repeat 5 ;;
+      seeds3)
+        S2A2_BENCH_DIR="$out/pi0_3seeds" run 280 benchmarks/policy_step.py \
+          --preset "${PROFILE_PRESET:-paper}" --policies pi0 --conditions s2a2 --batch 32 \
+          --dtype bfloat16 --skip-infer --n-seeds 3 --n-repeat 5 ;;
+      *) echo "PI0_ROWS: unknown row $row (allowed: bfloat16 float32 seeds3)" >&2; exit 2 ;;
+    esac
+  done
 fi
