@@ -163,7 +163,9 @@ def test_step_forms_agree():
 
     env = envs.make("localization", sim_dt=1 / 60)  # 2 substeps: a small unrolled program
     assert env.n_substeps == 2
-    state0 = env.reset(jax.random.PRNGKey(2))
+    # Jitted, as the step is: an eagerly built state's arrays are uncommitted, and the step's
+    # second call (on its own committed output) would compile the step a second time.
+    state0 = jax.jit(env.reset)(jax.random.PRNGKey(2))
     rng = np.random.default_rng(0)
     acts = (np.asarray(scene.HOME_QPOS) + rng.uniform(-0.3, 0.3, (3, 9))).astype(np.float32)
     acts[2, 4] = np.nan  # the last step is refused: error, physics state kept, step counted
