@@ -349,12 +349,6 @@ class Trainer:
             "batch_sharding": self._batch_sharding,
         }
 
-    def step_fn(self, num_steps: int = 1, phase_index: int = 0) -> Callable:
-        """The jitted multi-seed step ``(state, opt_state, batch, keys) -> (state, opt_state,
-        metrics)`` that :meth:`fit` runs in phase ``phase_index`` (for ``.lower`` /
-        ``.compile`` from :meth:`layout`'s abstract shapes)."""
-        return self._step_fn(phase_index, num_steps)
-
     def _abstract_state(self) -> TrainState:
         return abstract_seed_state(self._abs_params, self._abs_rest, self.n_seeds)
 
@@ -362,9 +356,6 @@ class Trainer:
         """The sharding of each leaf of ``tree`` (seed axis first): replicated, or split over
         the mesh with ``shard_params``."""
         return state_shardings(self.mesh, tree, shard=self.shard_params)
-
-    def _leaf_sharding(self, shape: tuple[int, ...]) -> Any:
-        return self._sharding_of(jax.ShapeDtypeStruct(shape, jnp.float32))
 
     def _abstract_opt(self, phase_index: int, num_steps: int) -> Any:
         tx, _, _ = self._tx(phase_index, num_steps)
@@ -380,9 +371,11 @@ class Trainer:
 
         return self._cached(build, "opt", self._schedule_key(phase_index, num_steps))(state.params)
 
-    def _step_fn(self, phase_index: int, num_steps: int) -> Callable:
-        """The compiled multi-seed step of phase ``phase_index`` (state and optimizer state
-        donated)."""
+    def step_fn(self, num_steps: int = 1, phase_index: int = 0) -> Callable:
+        """The jitted multi-seed step ``(state, opt_state, batch, keys) -> (state, opt_state,
+        metrics)`` of phase ``phase_index`` of a ``num_steps`` run, state and optimizer state
+        donated: what :meth:`fit` runs (``.lower`` / ``.compile`` it from :meth:`layout`'s
+        abstract shapes)."""
 
         def build():
             tx, sched, start = self._tx(phase_index, num_steps)
@@ -465,13 +458,13 @@ class Trainer:
         )
         phase = int(meta.get("phase", 0))
         abstract_state = self._abstract_state()
-        abstract_opt = jax.eval_shape(lambda s: self.init_opt(s, phase, num_steps), abstract_state)
+        abstract_opt = self._abstract_opt(phase, num_steps)
         state, opt_state = ckpt_lib.restore_train_state(
             mgr,
             step,
             abstract_state=abstract_state,
             abstract_opt=abstract_opt,
-            sharding=self._leaf_sharding,
+            sharding=lambda shape: self._sharding_of(jax.ShapeDtypeStruct(shape, jnp.float32)),
         )
         return state, opt_state, meta
 
@@ -552,7 +545,7 @@ class Trainer:
                     opt_state=opt_state,
                     step=start,
                     phase=phase,
-                    step_fn=self._step_fn(phase, num_steps),
+                    step_fn=self.step_fn(num_steps, phase),
                     last_ckpt=mgr.latest_step() if mgr is not None else None,
                     consumed=start,
                 )
@@ -622,7 +615,7 @@ class Trainer:
         while run.step >= run.bounds[run.phase][1]:
             run.phase += 1
         run.opt_state = self.init_opt(run.state, run.phase, run.num_steps)
-        run.step_fn = self._step_fn(run.phase, run.num_steps)
+        run.step_fn = self.step_fn(run.num_steps, run.phase)
         run.progress.update(run.task, description=self.phases[run.phase].name)
 
     def _check_finite(self, run: _Loop) -> None:
