@@ -10,6 +10,10 @@ older one to the current layout. History:
    keypoint encoders (``encoders.<key>``) are the shared
    :class:`policies.encoders.KeypointEncoder`, whose submodules ``backbone`` / ``kp`` are
    ``trunk`` / ``keypoints``.
+3. The pi0-style policy's backbone layers and ViT blocks are one stacked module each
+   (:class:`policies.pi0_blocks.LayerStack`): the parameters of ``backbone.layers.<i>.<sub>``
+   are ``backbone.layers.stack.<sub>`` with a leading layer axis, likewise ``vit.blocks``.
+   Configs and exported torch weights are unchanged.
 """
 
 from __future__ import annotations
@@ -17,7 +21,10 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-LAYOUT_VERSION = 2
+import jax
+import numpy as np
+
+LAYOUT_VERSION = 3
 
 #: Version 1 -> 2: config field renames, per policy.
 _CONFIG_RENAMES_V2 = {
@@ -26,6 +33,17 @@ _CONFIG_RENAMES_V2 = {
 }
 #: Version 1 -> 2: submodule renames inside ``encoders.<key>``, per policy.
 _ENCODER_RENAMES_V2 = {"diffusion": {"backbone": "trunk", "kp": "keypoints"}}
+#: Version 2 -> 3: per-layer subtrees stacked into ``<path>.stack``, per policy.
+_STACKS_V3 = {"pi0": (("backbone", "layers"), ("vit", "blocks"))}
+
+
+def changes_tree(policy: str, version: int) -> bool:
+    """Whether upgrading a checkpoint of layout ``version`` changes ``policy``'s config field
+    names or parameter paths (False: its trees are already in the current layout)."""
+    v = check_version(version)
+    if v < 2 and (policy in _CONFIG_RENAMES_V2 or policy in _ENCODER_RENAMES_V2):
+        return True
+    return v < 3 and policy in _STACKS_V3
 
 
 def check_version(version: Any) -> int:
@@ -66,10 +84,16 @@ def upgrade_path(policy: str, path: Sequence[str], version: int) -> tuple[str, .
     return path
 
 
-def upgrade_tree(policy: str, tree: Mapping[Any, Any], version: int) -> dict[Any, Any]:
+def upgrade_tree(
+    policy: str, tree: Mapping[Any, Any], version: int, *, seed_axis: bool = False
+) -> dict[Any, Any]:
     """A nested dict of model state (as ``nnx.to_pure_dict`` gives for ``params`` or ``rest``;
     keys are submodule names) of layout ``version`` with the current layout's paths (a new
-    dict; leaves are not copied)."""
+    dict; renamed leaves are not copied, stacked ones are).
+
+    Args:
+        seed_axis: the leaves carry a leading seed axis (layers are then stacked on axis 1).
+    """
     check_version(version)
 
     def walk(node, path):
@@ -82,22 +106,50 @@ def upgrade_tree(policy: str, tree: Mapping[Any, Any], version: int) -> dict[Any
             out[k if new == str(k) else new] = walk(v, sub)
         return out
 
-    return walk(tree, ())
+    out = walk(tree, ())
+    if version < 3:
+        for path in _STACKS_V3.get(policy, ()):
+            _stack_layers(out, path, axis=1 if seed_axis else 0)
+    return out
+
+
+def _stack_layers(tree: dict[Any, Any], path: Sequence[str], axis: int) -> None:
+    """Replaces the per-layer subtrees ``{0: t0, 1: t1, ...}`` at ``path`` of ``tree`` (in
+    place) by ``{"stack": t}``, every leaf of ``t`` the layers' leaves stacked on ``axis``.
+    Absent paths (a condition without cameras has no ViT) are left alone."""
+    parent = tree
+    for k in path[:-1]:
+        parent = parent.get(k) if isinstance(parent, Mapping) else None
+    node = parent.get(path[-1]) if isinstance(parent, Mapping) else None
+    if not isinstance(node, Mapping) or not node or "stack" in node:
+        return
+    keys = sorted(node, key=lambda k: int(k))
+    if [int(k) for k in keys] != list(range(len(keys))):
+        raise ValueError(f"layers at {'.'.join(path)} are numbered {keys}, expected 0..n-1")
+    layers = [node[k] for k in keys]
+    parent[path[-1]] = {"stack": jax.tree.map(lambda *xs: np.stack(xs, axis=axis), *layers)}
 
 
 def upgrade_checkpoint(
-    config: Mapping[str, Any], model_state: Mapping[str, Any], version: int
+    config: Mapping[str, Any],
+    model_state: Mapping[str, Any],
+    version: int,
+    *,
+    seed_axis: bool = False,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
     """``(config, model_state)`` of a checkpoint of layout ``version`` in the current layout.
 
     Args:
         config: the stored policy config dict (``config["policy"]`` names the policy).
-        model_state: ``{"params": tree, "rest": tree}`` (any leading seed axis is kept).
+        model_state: ``{"params": tree, "rest": tree}``.
         version: the layout version the checkpoint was written with.
+        seed_axis: the leaves carry a leading seed axis (kept).
 
     Raises:
         ValueError: ``version`` is not readable (see :func:`check_version`).
     """
     policy = str(config.get("policy"))
-    state = {k: upgrade_tree(policy, v, version) for k, v in model_state.items()}
+    state = {
+        k: upgrade_tree(policy, v, version, seed_axis=seed_axis) for k, v in model_state.items()
+    }
     return upgrade_config(config, version), state

@@ -26,7 +26,8 @@ Structure (paper Appendix "pi0", openpi's ``pi0.py`` layout):
 
 Precision: ``cfg.dtype = "bfloat16"`` (paper preset) computes matmuls in bf16 with float32
 parameters, float32 softmax/normalization statistics and a float32 loss. ``cfg.remat = True``
-(paper preset) wraps every backbone and ViT layer in ``nnx.remat`` (gradient checkpointing).
+(paper preset) recomputes every backbone and ViT layer in the backward pass (gradient
+checkpointing; the layers of each run in one ``lax.scan``, :class:`policies.pi0_blocks.LayerStack`).
 Gradient clipping at 1.0 is in the optimizer preset (``OPTIMIZER_PRESETS["pi0"]``).
 
 The paper fine-tunes pretrained weights (``lerobot/pi0_base``); none can be downloaded here, so
@@ -176,7 +177,7 @@ class Pi0Config(base.PolicyConfig):
     dtype: str = "bfloat16"
     """Compute dtype (paper: bf16 mixed precision; parameters stay float32)."""
     remat: bool = True
-    """Gradient checkpointing of every ViT and backbone layer (nnx.remat)."""
+    """Gradient checkpointing of every ViT and backbone layer (``jax.checkpoint`` per layer)."""
     max_state_dim: int = 32
     """State is zero-padded to this size."""
     max_action_dim: int = 32

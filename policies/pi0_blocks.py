@@ -1,6 +1,6 @@
 """Transformer blocks of the pi0-style policy: rotary positions, grouped/multi-query
 attention, the two-expert Gemma-style decoder (:class:`DualBackbone`) and the SigLIP-style
-image encoder (:class:`ViT`).
+image encoder (:class:`ViT`), each a :class:`LayerStack` of its layers run by one ``lax.scan``.
 
 Layers compute in ``dtype`` with float32 parameters; softmax and normalization statistics are
 float32. See :mod:`policies.pi0` for how the policy wires them.
@@ -16,6 +16,78 @@ import jax.numpy as jnp
 from flax import nnx
 
 f32 = jnp.float32
+
+# --------------------------------------------------------------------------------------------
+# A stack of identical layers, run by one lax.scan
+# --------------------------------------------------------------------------------------------
+
+
+def _take(x, i: int):
+    """Entry ``i`` of the leading (layer) axis of an array or a ``jax.ShapeDtypeStruct``."""
+    if isinstance(x, jax.ShapeDtypeStruct):
+        return jax.ShapeDtypeStruct(x.shape[1:], x.dtype)
+    return x[i]
+
+
+class LayerStack(nnx.Module):
+    """``depth`` layers of one structure whose parameters are stacked on a leading axis.
+
+    Built from ``depth`` calls of ``make()`` (so the parameters are drawn in the same order and
+    take the same values as a Python list of the layers); :meth:`scan` runs them in one
+    ``lax.scan``, which XLA lowers and compiles once instead of once per layer (the paper
+    preset's 18 backbone and 27 ViT layers unrolled were 86 % of its training program).
+
+    The parameter paths hold the stack: ``<name>.stack.<sub>.kernel`` of shape
+    ``(depth, ...)``. ``stack[i]`` is a read-only view of layer ``i`` (a module with that
+    layer's slice of every parameter, a copy: writing to it does not change the stack).
+    """
+
+    unroll: int | bool = 1
+    """``lax.scan``'s ``unroll`` for every stack (class-wide): True lowers every layer, as a
+    Python loop over the layers would (``benchmarks/compile_time.py`` sets it for its
+    reference); results are the same either way."""
+
+    def __init__(self, make, depth: int):
+        if depth < 1:
+            raise ValueError(f"a layer stack needs depth >= 1, got {depth}")
+        layers = [make() for _ in range(depth)]
+        graphdef, *_ = nnx.split(layers[0])
+        states = [nnx.split(layer)[1] for layer in layers]
+        self.depth = depth
+        self.stack = nnx.merge(graphdef, jax.tree.map(lambda *xs: jnp.stack(xs), *states))
+
+    def __len__(self) -> int:
+        return self.depth
+
+    def __getitem__(self, i: int) -> nnx.Module:
+        if not -self.depth <= i < self.depth:
+            raise IndexError(f"layer {i} of a stack of {self.depth}")
+        graphdef, state = nnx.split(self.stack)
+        return nnx.merge(graphdef, jax.tree.map(lambda x: _take(x, i % self.depth), state))
+
+    def scan(self, body, carry, xs=None, *, remat: bool = False):
+        """Runs ``body(layer, carry, x) -> (carry, y)`` over the layers in order.
+
+        Args:
+            body: one layer's step; ``layer`` is the module of that layer's parameters.
+            carry: the pytree passed from layer to layer (None leaves allowed).
+            xs: a pytree of per-layer inputs with a leading ``depth`` axis, or None.
+            remat: recompute each layer's activations in the backward pass
+                (``jax.checkpoint`` of the step: gradient checkpointing per layer).
+
+        Returns:
+            ``(carry, ys)`` with ``ys`` the per-layer outputs stacked (depth, ...).
+        """
+        graphdef, state = nnx.split(self.stack)
+
+        def step(c, inp):
+            st, x = inp
+            return body(nnx.merge(graphdef, st), c, x)
+
+        if remat:
+            step = jax.checkpoint(step)
+        return jax.lax.scan(step, carry, (state, xs), unroll=LayerStack.unroll)
+
 
 # --------------------------------------------------------------------------------------------
 # Rotary positions
@@ -211,21 +283,19 @@ class DualBackbone(nnx.Module):
             raise ValueError(f"n_heads={n_heads} must be a multiple of n_kv_heads={n_kv_heads}")
         if head_dim % 2:
             raise ValueError(f"head_dim must be even for rotary positions, got {head_dim}")
-        self.layers = nnx.List(
-            [
-                DualLayer(prefix, suffix, n_heads, n_kv_heads, head_dim, dtype=dtype, rngs=rngs)
-                for _ in range(depth)
-            ]
+        self.layers = LayerStack(
+            lambda: DualLayer(
+                prefix, suffix, n_heads, n_kv_heads, head_dim, dtype=dtype, rngs=rngs
+            ),
+            depth,
         )
         self.prefix_norm = RMSNorm(prefix.width)
         self.suffix_norm = RMSNorm(suffix.width)
         self.remat = remat
 
     def __call__(self, xp, xs, pos_p, pos_s, mask, kv_cache=None, train: bool = False):
-        """Runs all layers (each in ``nnx.remat`` when ``self.remat`` and ``train``).
-
-        Gradient checkpointing is for the training pass only: inference runs inside
-        ``lax.scan`` (the Euler loop), where the lifted ``nnx.remat`` must not be used.
+        """Runs all layers in one ``lax.scan`` (each layer rematerialized in the backward pass
+        when ``self.remat`` and ``train``: gradient checkpointing is for training only).
 
         Args:
             xp, xs, pos_p, pos_s, mask: as :meth:`DualLayer.__call__`.
@@ -235,17 +305,16 @@ class DualBackbone(nnx.Module):
             ``(xp, xs, kv)``: final-normed streams (None where absent) and the per-layer keys and
             values of the present streams, stacked (depth, B, L, K, D).
         """
-        call = lambda layer, *a: layer(*a)
-        if self.remat and train:
-            call = nnx.remat(call)
-        ks, vs = [], []
-        for i, layer in enumerate(self.layers):
-            cache = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
-            xp, xs, (k, v) = call(layer, xp, xs, pos_p, pos_s, mask, cache)
-            ks.append(k), vs.append(v)
+
+        def body(layer, carry, cache):
+            xp, xs, kv = layer(*carry, pos_p, pos_s, mask, cache)
+            return (xp, xs), kv
+
+        remat = self.remat and train
+        (xp, xs), kv = self.layers.scan(body, (xp, xs), kv_cache, remat=remat)
         xp = None if xp is None else self.prefix_norm(xp)
         xs = None if xs is None else self.suffix_norm(xs)
-        return xp, xs, (jnp.stack(ks), jnp.stack(vs))
+        return xp, xs, kv
 
 
 # --------------------------------------------------------------------------------------------
@@ -298,8 +367,8 @@ class ViT(nnx.Module):
         self.pos_embed = nnx.Param(
             jax.random.normal(rngs.params(), (n_tok, width), f32) * (1.0 / math.sqrt(width))
         )
-        self.blocks = nnx.List(
-            [ViTBlock(width, mlp_dim, n_heads, dtype=dtype, rngs=rngs) for _ in range(depth)]
+        self.blocks = LayerStack(
+            lambda: ViTBlock(width, mlp_dim, n_heads, dtype=dtype, rngs=rngs), depth
         )
         self.norm = nnx.LayerNorm(width, epsilon=1e-6, dtype=dtype, rngs=rngs)
         self.remat = remat
@@ -309,9 +378,5 @@ class ViT(nnx.Module):
         x = self.patch_embed(images * 2.0 - 1.0)
         x = x.reshape(x.shape[0], -1, x.shape[-1])
         x = x + self.pos_embed[...].astype(x.dtype)
-        call = lambda blk, h: blk(h)
-        if self.remat and train:
-            call = nnx.remat(call)
-        for blk in self.blocks:
-            x = call(blk, x)
+        x, _ = self.blocks.scan(lambda blk, h, _: (blk(h), None), x, remat=self.remat and train)
         return self.norm(x)

@@ -26,12 +26,14 @@ from policies import compat
 from s2a2_jax.train.configio import config_from_dict, to_jsonable
 from s2a2_jax.train.step import TrainState, tree_all_finite, unstack_seed
 
-FORMAT = "s2a2-trainer-2"
+FORMAT = "s2a2-trainer-3"
 """Checkpoint format tag stored in every checkpoint's meta JSON."""
 #: Readable checkpoint formats and the policy layout version (``policies.compat``) each holds.
-#: Format 1 (layout 1: older encoder field and parameter names) is upgraded on load; resuming
-#: training needs the current format.
-FORMAT_LAYOUTS = {"s2a2-trainer-1": 1, FORMAT: 2}
+#: An older format is upgraded on load (layout 1: older encoder field and parameter names;
+#: layout 2: the pi0-style policy's layers unstacked); training resumes from format 2 too when
+#: the upgrade leaves that policy's trees as they are (every policy but pi0).
+FORMAT_LAYOUTS = {"s2a2-trainer-1": 1, "s2a2-trainer-2": 2, FORMAT: 3}
+RESUMABLE_FORMATS = ("s2a2-trainer-2", FORMAT)
 
 
 class Checkpoint(NamedTuple):
@@ -211,13 +213,18 @@ def check_resumable(
         num_steps: the resuming run's total steps.
 
     Raises:
-        ValueError: an older checkpoint format (it loads for evaluation and export, but
-            training resumes only from the current one), other seeds, or a policy config
-            differing in some field (names them).
+        ValueError: an older checkpoint format whose policy trees differ from today's (it
+            loads for evaluation and export, but training resumes only from the current
+            layout: :data:`RESUMABLE_FORMATS` and ``policies.compat.changes_tree``), other
+            seeds, or a policy config differing in some field (names them).
     """
-    if meta.get("format") != FORMAT:
+    fmt = meta.get("format")
+    policy = str(meta.get("config", {}).get("policy"))
+    if fmt != FORMAT and (
+        fmt not in RESUMABLE_FORMATS or compat.changes_tree(policy, FORMAT_LAYOUTS[fmt])
+    ):
         raise ValueError(
-            f"checkpoint at {where} has format {meta.get('format')!r}; resuming training needs "
+            f"checkpoint at {where} has format {fmt!r}; resuming {policy} training needs "
             f"{FORMAT!r} (evaluate or export it, or retrain with --overwrite)"
         )
     if list(meta["seeds"]) != list(seeds):
@@ -461,7 +468,9 @@ def _load_step(directory: Path, step: int | None, seed_index: int | None) -> Che
     config = meta["config"]
     layout = FORMAT_LAYOUTS[meta["format"]]
     if layout != compat.LAYOUT_VERSION:
-        config, model_state = compat.upgrade_checkpoint(config, model_state, layout)
+        config, model_state = compat.upgrade_checkpoint(
+            config, model_state, layout, seed_axis=seed_index is None
+        )
     return Checkpoint(
         config=config,
         model_state=model_state,

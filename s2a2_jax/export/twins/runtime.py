@@ -149,7 +149,8 @@ FORMAT = "s2a2-export-2"
 
 #: Readable export formats -> the policy layout version their config and weight names use
 #: (``policies.compat``: layout 2 renamed ACT's and Diffusion Policy's encoder fields and
-#: Diffusion Policy's keypoint-encoder submodules).
+#: Diffusion Policy's keypoint-encoder submodules; layout 3 changed only JAX parameter paths,
+#: which an export does not hold).
 FORMAT_LAYOUTS = {"s2a2-export-1": 1, FORMAT: 2}
 
 

@@ -84,3 +84,54 @@ def test_load_checkpoint_without_run_objects(tmp_path):
     for key, feats in cfg.norm_stats.to_dict().items():
         for name, values in feats.items():
             np.testing.assert_allclose(stored[key][name], values, rtol=1e-6)
+
+
+def test_pi0_checkpoint_of_format_2_loads_with_its_layers_stacked(tmp_path):
+    """Format 2 held the pi0-style policy's layers one subtree each: it loads (for evaluation
+    and export) into today's stacked layers, and refuses to resume training."""
+    import orbax.checkpoint as ocp
+
+    import policies
+    from s2a2_jax.train import configio
+
+    cfg = policies.config("pi0", "ci", "s2a2", depth=2)
+    model = cfg.create(jax.random.key(3))
+    params = jax.tree.map(np.asarray, nnx.to_pure_dict(nnx.state(model, nnx.Param)))
+    v2 = jax.tree.map(lambda x: np.stack([x, x]), params)  # a seed axis of two equal seeds
+    for parent, name in ((v2["backbone"], "layers"), (v2["vit"], "blocks")):
+        stack = parent[name].pop("stack")
+        n = jax.tree.leaves(stack)[0].shape[1]
+        parent[name] = {str(i): jax.tree.map(lambda x, i=i: x[:, i], stack) for i in range(n)}
+    meta = {
+        "format": "s2a2-trainer-2",
+        "config": configio.config_to_dict(cfg),
+        "step": 1,
+        "phase": 0,
+        "seeds": [0, 1],
+        "num_steps": 1,
+        "rng_keys": [[0, 0], [0, 1]],
+        "has_norm_stats": False,
+    }
+    mgr = checkpoint.checkpoint_manager(tmp_path / "checkpoints")
+    items = {
+        "model": ocp.args.PyTreeSave({"params": v2}),
+        "opt": ocp.args.PyTreeSave({"x": np.zeros(1)}),
+        "meta": ocp.args.JsonSave(meta),
+    }
+    mgr.save(1, args=ocp.args.Composite(**items), force=True)
+    mgr.wait_until_finished()
+    mgr.close()
+    batch = cfg.fake_batch(2, jax.random.key(1))
+    want = model.sample_actions(batch["obs"], jax.random.key(2))
+    for seed_index in (1, None):
+        ck = checkpoint.load_checkpoint(tmp_path, seed_index=seed_index)
+        got = checkpoint.restore_model(ck, seed_index=seed_index or 0)
+        np.testing.assert_array_equal(got.sample_actions(batch["obs"], jax.random.key(2)), want)
+    kw = dict(seeds=[0, 1], config=meta["config"], num_steps=1)
+    with pytest.raises(ValueError, match="'s2a2-trainer-2'; resuming pi0 training needs"):
+        checkpoint.check_resumable(meta, "here", **kw)
+    # A format-2 checkpoint of a policy whose layout did not change resumes.
+    tiny = configio.config_to_dict(tiny_config())
+    checkpoint.check_resumable(
+        {**meta, "config": tiny}, "here", seeds=[0, 1], config=tiny, num_steps=1
+    )
