@@ -20,8 +20,8 @@
 #   pi0:     the pi0-style policy at the paper preset, s2a2, the rows of PI0_ROWS (default
 #            "bfloat16 seeds3 float32"), one process of up to 280 s each: bf16 and fp32 training
 #            and inference, and seeds3 its bf16 step with 3 vmapped seeds (its device memory;
-#            compiled, not run, if it does not fit). Two calls: PI0_ROWS="bfloat16 seeds3",
-#            then PI0_ROWS=float32
+#            compiled, not run, if it does not fit: at batch 32 it needs 183 GB). All three
+#            fit one call
 # Each benchmark has its own time limit so one slow row cannot eat the others' budget.
 set -uo pipefail
 out="${1:-${OUT:-benchmarks/results}}"
@@ -89,7 +89,7 @@ if [[ $part == policies ]]; then
   done
 fi
 if [[ $part == pi0 ]]; then
-  # the pi0-style policy's paper-preset step did not compile in 230 s: one process per row
+  # one process per row (each compiles its programs in about 70 s on an H200)
   for row in ${PI0_ROWS:-bfloat16 seeds3 float32}; do
     case $row in
       bfloat16|float32)

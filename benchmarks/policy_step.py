@@ -3,11 +3,14 @@
 For each policy and input condition at a preset (``paper`` on the GPU): one jitted AdamW/Adam
 training step ``(params, opt_state, rest, batch, key) -> (params, opt_state, rest, loss)`` with
 the parameters and optimizer state donated, and one jitted ``sample_actions`` (a chunk; for
-Diffusion the full 100-step DDPM loop). The model FLOPs per call come from XLA's cost analysis of
-the compiled program; utilization = FLOPs / median time / the device's dense peak for the dtype
-(H100 SXM: 989 TFLOP/s bf16, 495 TFLOP/s TF32; unknown devices: not reported). XLA counts a
-``lax.scan``/while body once, so Diffusion's sampling FLOPs (a 100-step loop) are a per-step
-figure, not per chunk. ``compile_s`` in the JSON is the first call after an explicit AOT compile,
+Diffusion the full 100-step DDPM loop). MFU = the program's matmul and convolution FLOPs
+(``matmul_flops``, counted from its jaxpr with every ``lax.scan`` step: :mod:`benchmarks._flops`)
+/ median time / the device's dense peak for the dtype (H100 SXM: 989 TFLOP/s bf16, 495 TFLOP/s
+TF32; unknown devices: not reported). XLA's own count (``flops``, ``utilization`` in the JSON)
+counts a ``lax.scan``/while body once, so for Diffusion's sampling (a 100-step loop), the
+pi0-style policy (its layers in a scan) and its Euler sampler it is a fraction of the work.
+``--count-only`` counts the FLOPs from shapes alone, without a device.
+``compile_s`` in the JSON is the first call after an explicit AOT compile,
 whose own wall time is ``aot_compile_s``. ``median ms`` waits for each step before timing the
 next; ``pipelined ms`` (``pipelined_s``) dispatches ``n_repeat`` steps back to back and waits
 once, as a training loop does: where it is lower, the host's dispatch of a step was part of
@@ -35,6 +38,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import sys
@@ -45,8 +49,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
+from flax import nnx  # noqa: E402
 
 import policies  # noqa: E402
+from benchmarks._flops import FlopCount, matmul_flops  # noqa: E402
 from benchmarks._harness import parse_batches, print_table, time_fn, write_json  # noqa: E402
 from policies import base  # noqa: E402
 
@@ -120,14 +126,17 @@ def device_memory_limit() -> int | None:
     return stats.get("bytes_limit")
 
 
-def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False, n_seeds=1):
-    """Times one training step; ``n_seeds`` > 1: the step of that many seeds vmapped over a
-    leading seed axis, as the trainer runs them. Returns ``(times, flops, n_params, memory)``;
-    ``times`` is None when the program's memory exceeds the device's (then only compiled,
-    from abstract shapes: nothing is allocated)."""
+def _train_program(cfg, batch_size, flat_optimizer=False, n_seeds=1, abstract=False):
+    """The jitted training step and its arguments: ``(jstep, args, batch, key, init)``.
+
+    ``args`` are arrays for one seed, unless ``abstract``; for ``n_seeds`` > 1 or with
+    ``abstract`` they are shapes only (``jax.ShapeDtypeStruct``) and ``init()`` builds them.
+    """
     opt = make_optimizer(cfg, flat_optimizer)
     grad_fn = jax.value_and_grad(base.loss_fn, argnums=1, has_aux=True)
-    batch = cfg.fake_batch(batch_size, jax.random.key(1))
+    batch = jax.eval_shape(lambda k: cfg.fake_batch(batch_size, k), jax.random.key(1))
+    if not abstract:
+        batch = cfg.fake_batch(batch_size, jax.random.key(1))
     graph = {}
 
     def init_one(key):
@@ -140,17 +149,30 @@ def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False,
         return optax.apply_updates(params, upd), opt_state, rest, loss
 
     if n_seeds == 1:
-        params, rest, opt_state = init_one(jax.random.key(0))
         key = jax.random.key(2)
         jstep = jax.jit(step, donate_argnums=(0, 1, 2))
-        args = (params, opt_state, rest)
-    else:
-        seeds = jax.random.split(jax.random.key(0), n_seeds)
-        p_abs, r_abs, o_abs = jax.eval_shape(jax.vmap(init_one), seeds)
-        batch = jax.tree.map(lambda x: jnp.stack([x] * n_seeds), batch)
-        key = jax.random.split(jax.random.key(2), n_seeds)
-        jstep = jax.jit(jax.vmap(step), donate_argnums=(0, 1, 2))
-        args = (p_abs, o_abs, r_abs)
+        if abstract:
+            p_abs, r_abs, o_abs = jax.eval_shape(init_one, jax.random.key(0))
+            return jstep, (p_abs, o_abs, r_abs), batch, key, lambda: init_one(jax.random.key(0))
+        params, rest, opt_state = init_one(jax.random.key(0))
+        return jstep, (params, opt_state, rest), batch, key, None
+    seeds = jax.random.split(jax.random.key(0), n_seeds)
+    p_abs, r_abs, o_abs = jax.eval_shape(jax.vmap(init_one), seeds)
+    batch = jax.tree.map(lambda x: jnp.stack([x] * n_seeds), batch)
+    key = jax.random.split(jax.random.key(2), n_seeds)
+    jstep = jax.jit(jax.vmap(step), donate_argnums=(0, 1, 2))
+    init = lambda: jax.jit(jax.vmap(init_one))(seeds)
+    return jstep, (p_abs, o_abs, r_abs), batch, key, init
+
+
+def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False, n_seeds=1):
+    """Times one training step; ``n_seeds`` > 1: the step of that many seeds vmapped over a
+    leading seed axis, as the trainer runs them. Returns ``(times, flops, n_params, memory,
+    count)`` (``count``: :func:`benchmarks._flops.matmul_flops` of the step); ``times`` is None
+    when the program's memory exceeds the device's (then only compiled, from abstract shapes:
+    nothing is allocated)."""
+    jstep, args, batch, key, init = _train_program(cfg, batch_size, flat_optimizer, n_seeds)
+    count = _count(jstep, *args, batch, key)
     t0 = time.perf_counter()
     compiled = jstep.lower(*args, batch, key).compile()
     aot_s = time.perf_counter() - t0
@@ -159,9 +181,10 @@ def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False,
     n_params = base.count_params(args[0]) // n_seeds
     limit = device_memory_limit()
     if memory and limit and memory["total_bytes"] > limit:
-        return None, flops, n_params, memory | {"device_limit_bytes": limit}
-    if n_seeds > 1:
-        params, rest, opt_state = jax.jit(jax.vmap(init_one))(seeds)
+        return None, flops, n_params, memory | {"device_limit_bytes": limit}, count
+    params, opt_state, rest = args
+    if init is not None:
+        params, rest, opt_state = init()
     state = {"p": params, "o": opt_state, "r": rest}
 
     def run():
@@ -180,7 +203,18 @@ def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False,
         with jax.profiler.trace(str(trace_dir)):
             for _ in range(TRACED_CALLS):
                 jax.block_until_ready(run())
-    return t, flops, n_params, memory
+    return t, flops, n_params, memory, count
+
+
+def _count(fn, *args):
+    """:func:`benchmarks._flops.matmul_flops` of ``fn(*args)``; a jaxpr it cannot read (a
+    primitive of another JAX version) is reported and gives ``FlopCount(nan, 0)``: the row is
+    still timed."""
+    try:
+        return matmul_flops(fn, *args)
+    except Exception as e:  # noqa: BLE001 - the timing must not depend on the count
+        print(f"matmul FLOPs not counted: {type(e).__name__}: {e}", flush=True)
+        return FlopCount(float("nan"), 0)
 
 
 def _pipelined(run, n: int) -> float:
@@ -192,18 +226,46 @@ def _pipelined(run, n: int) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def bench_infer(cfg, batch_size, n_repeat):
+def _infer_program(cfg, batch_size):
+    """The jitted ``sample_actions`` of one model and its arguments."""
     model = cfg.create(jax.random.key(0))
     graphdef, params, rest = base.split(model)
     obs = cfg.fake_obs(batch_size, jax.random.key(1))
     f = jax.jit(lambda p, r, o, k: base.sample_fn(graphdef, p, r, o, k))
+    return f, (params, rest, obs, jax.random.key(2))
+
+
+def bench_infer(cfg, batch_size, n_repeat):
+    """Times one chunk's inference: ``(times, flops, count)``."""
+    f, args = _infer_program(cfg, batch_size)
+    count = _count(f, *args)
     t0 = time.perf_counter()
-    compiled = f.lower(params, rest, obs, jax.random.key(2)).compile()
+    compiled = f.lower(*args).compile()
     aot_s = time.perf_counter() - t0
     flops = flops_of(compiled)
-    t = time_fn(compiled, params, rest, obs, jax.random.key(2), n_repeat=n_repeat, n_warmup=2)
+    t = time_fn(compiled, *args, n_repeat=n_repeat, n_warmup=2)
     t["aot_compile_s"] = aot_s
-    return t, flops
+    return t, flops, count
+
+
+def count_rows(cfg, train_batches, infer_batches, flat_optimizer, n_seeds, skip_infer):
+    """Matmul FLOPs of the training step and inference at every batch size, from shapes
+    alone (traced, not compiled or run: ``--count-only``)."""
+    rows = []
+    for b in train_batches:
+        jstep, args, batch, key, _ = _train_program(cfg, b, flat_optimizer, n_seeds, True)
+        c = matmul_flops(jstep, *args, batch, key)
+        rows.append(dict(kind="train", batch=b, n_seeds=n_seeds, matmul_flops=c.flops))
+        rows[-1]["unknown_trip_loops"] = c.while_loops
+    for b in [] if skip_infer else infer_batches:
+        model = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
+        graphdef, params, rest = base.split(model)
+        obs = jax.eval_shape(lambda k, b=b: cfg.fake_obs(b, k), jax.random.key(1))
+        f = jax.jit(lambda p, r, o, k, g=graphdef: base.sample_fn(g, p, r, o, k))
+        c = matmul_flops(f, params, rest, obs, jax.random.key(2))
+        rows.append(dict(kind="infer", batch=b, matmul_flops=c.flops))
+        rows[-1]["unknown_trip_loops"] = c.while_loops
+    return rows
 
 
 def main(argv=None):
@@ -238,6 +300,12 @@ def main(argv=None):
         "paper's 3); a program larger than the device's memory is compiled, not run",
     )
     p.add_argument(
+        "--count-only",
+        action="store_true",
+        help="only count each program's matmul FLOPs from its shapes (traced, not compiled or "
+        "run; no device memory used): the figures MFU is computed from",
+    )
+    p.add_argument(
         "--trace-dir",
         default=None,
         help="also record a jax.profiler trace of 3 warm training steps of every row, in "
@@ -266,6 +334,23 @@ def main(argv=None):
         "n_seeds": a.n_seeds,
         "results": results,
     }
+    if a.count_only:
+        out = []
+        payload = {"preset": preset, "n_seeds": a.n_seeds, "counts": out}
+        for name in [n for n in a.policies.split(",") if n]:
+            for cond in [c for c in a.conditions.split(",") if c]:
+                cfg = policies.config(name, preset, cond)
+                for r in count_rows(
+                    cfg, train_batches, infer_batches, a.flat_optimizer, a.n_seeds, a.skip_infer
+                ):
+                    out.append(dict(policy=name, condition=cond, **r))
+                    print(
+                        f"{name} {cond} {r['kind']} batch {r['batch']}: "
+                        f"{r['matmul_flops'] / 1e12:.4g} TFLOP (matmul)",
+                        flush=True,
+                    )
+                    write_json("policy_step_counts", payload)
+        return
     columns = [
         "policy",
         "condition",
@@ -277,7 +362,7 @@ def main(argv=None):
         "memory GB",
         "steps|actions /s",
         "TFLOP/call",
-        "util",
+        "MFU",
         "x LeRobot",
     ]
 
@@ -309,7 +394,7 @@ def main(argv=None):
                         tdir = None
                         if a.trace_dir:
                             tdir = os.path.join(a.trace_dir, f"{name}_{cond}_{dtype}_b{b}")
-                        t, flops, n_params, mem = bench_train(
+                        t, flops, n_params, mem, count = bench_train(
                             cfg, b, n_repeat, tdir, a.flat_optimizer, a.n_seeds
                         )
                     except Exception as e:  # e.g. out of memory: record it, go on
@@ -322,12 +407,20 @@ def main(argv=None):
                             "train",
                             f"{need:.1f} GB of device memory needed (XLA's buffer assignment), "
                             f"{have:.1f} GB available: not run",
-                            dict(n_seeds=a.n_seeds, n_params=n_params, flops=flops, memory=mem),
+                            dict(
+                                n_seeds=a.n_seeds,
+                                n_params=n_params,
+                                flops=flops,
+                                matmul_flops=None if math.isnan(count.flops) else count.flops,
+                                memory=mem,
+                            ),
                             **key,
                         )
                         continue
                     ms = t["median_s"] * 1e3
                     util = flops / t["median_s"] / (peak * 1e12) if flops and peak else None
+                    mfu = count.flops / t["median_s"] / (peak * 1e12) if peak else None
+                    mfu = None if mfu is None or math.isnan(mfu) else mfu
                     ref = LEROBOT_H100_ACT["train_ms"].get(b) if name == "act" else None
                     ratio = ref / ms if ref and "H100" in kind and preset == "paper" else None
                     emit(
@@ -341,8 +434,8 @@ def main(argv=None):
                             t["pipelined_s"] * 1e3,
                             gb,
                             1e3 / ms,
-                            (flops or 0) / 1e12,
-                            util or 0.0,
+                            count.flops / 1e12,
+                            mfu or 0.0,
                             ratio or 0.0,
                         ],
                         dict(
@@ -356,6 +449,9 @@ def main(argv=None):
                             memory=mem,
                             flops=flops,
                             utilization=util,
+                            matmul_flops=None if math.isnan(count.flops) else count.flops,
+                            unknown_trip_loops=count.while_loops,
+                            mfu=mfu,
                             lerobot_ms=ref,
                             speedup=ratio,
                             **t,
@@ -367,13 +463,15 @@ def main(argv=None):
                     key = dict(policy=name, condition=cond, dtype=dtype, batch=b)
                     print(f"{name} {cond} {dtype} infer batch {b}: compiling...", flush=True)
                     try:
-                        t, flops = bench_infer(cfg, b, n_repeat)
+                        t, flops, count = bench_infer(cfg, b, n_repeat)
                     except Exception as e:  # e.g. out of memory: record it, go on
                         failed("infer", f"{type(e).__name__}: {e}", **key)
                         continue
                     ms = t["median_s"] * 1e3
                     per_action = ms / cfg.n_action_steps
                     util = flops / t["median_s"] / (peak * 1e12) if flops and peak else None
+                    mfu = count.flops / t["median_s"] / (peak * 1e12) if peak else None
+                    mfu = None if mfu is None or math.isnan(mfu) else mfu
                     ref = LEROBOT_H100_ACT["infer_ms"].get(b) if name == "act" else None
                     ratio = ref / ms if ref and "H100" in kind and preset == "paper" else None
                     emit(
@@ -387,8 +485,8 @@ def main(argv=None):
                             0.0,
                             0.0,
                             1e3 / per_action,
-                            (flops or 0) / 1e12,
-                            util or 0.0,
+                            count.flops / 1e12,
+                            mfu or 0.0,
                             ratio or 0.0,
                         ],
                         dict(
@@ -400,6 +498,9 @@ def main(argv=None):
                             ms_per_executed_action=per_action,
                             flops=flops,
                             utilization=util,
+                            matmul_flops=None if math.isnan(count.flops) else count.flops,
+                            unknown_trip_loops=count.while_loops,
+                            mfu=mfu,
                             lerobot_ms=ref,
                             speedup=ratio,
                             **t,

@@ -17,7 +17,8 @@ The modules, bottom up:
 * :mod:`~s2a2_jax.train.stream`: positioning the batch stream for exact resume.
 * :mod:`~s2a2_jax.train.validation`: the jitted held-out loss and per-dimension open-loop
   action error of every seed, the trainer's validation hook.
-* :mod:`~s2a2_jax.train.trainer`: :class:`Trainer` and :func:`train`, the loop.
+* :mod:`~s2a2_jax.train.trainer`: :class:`Trainer` and :func:`train`: the state, its layout and
+  the compiled step; :mod:`~s2a2_jax.train.loop`: the loop of ``Trainer.fit``.
 
 The names below are the API the rest of the project uses; everything else is imported from
 its submodule (``from s2a2_jax.train import optim``).
