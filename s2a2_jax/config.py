@@ -69,7 +69,7 @@ AFTER_TRAIN: tuple[str, ...] = ("eval", "analyze", "export")
 #: the run's saved config.
 SAFE_AFTER_TRAIN = frozenset(
     "stage data_dir out_dir run_name resume overwrite eval_episodes eval_steps video_episodes "
-    "export_dir setup table sweep shard_params".split()
+    "export_dir setup table sweep shard_params flat_optimizer".split()
 )
 
 #: Paper (Appendix, simulation setup): demonstrations and training steps per task.
@@ -297,6 +297,10 @@ class RunConfig:
     instead of a full copy on each, for a policy whose seeds do not fit one device (the pi0-style
     policy at the paper preset needs 131 GB for 3 seeds before activations). The same results;
     a checkpoint restores under either layout."""
+    flat_optimizer: bool = False
+    """Run the optimizer on all parameters concatenated into one vector: the same updates in a
+    few large kernels instead of a few per parameter array (ACT's paper-preset step at batch 64:
+    10-20 % faster on an H200). A run resumes only with the setting it started with."""
     video_episodes: Annotated[int | None, _flag("video_episodes", "INT")] = None
     """Evaluation episodes written to the run's video (0 to skip)."""
     export_dir: str = ""

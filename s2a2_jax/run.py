@@ -372,6 +372,7 @@ def stage_train(cfg: RunConfig):
         extra_meta={"frontend": frontend_record.of_dataset(ds.meta)},
         batch_per_seed=len(seeds) > 1,
         shard_params=cfg.shard_params,
+        flat_optimizer=cfg.flat_optimizer,
     )
     workspace.console().print(
         f"[bold]train[/] {cfg.policy} ({cfg.policy_preset}) / {cfg.condition} on {cfg.task}: "

@@ -195,6 +195,11 @@ def read_meta(mgr, step: int) -> dict[str, Any]:
     return dict(meta)
 
 
+class NotResumableError(ValueError):
+    """A checkpoint that is intact but belongs to another run setup (format, seeds, policy
+    config, optimizer layout): resuming from it is refused, and no older checkpoint is tried."""
+
+
 def check_resumable(
     meta: Mapping[str, Any],
     where: str,
@@ -213,29 +218,30 @@ def check_resumable(
         num_steps: the resuming run's total steps.
 
     Raises:
-        ValueError: an older checkpoint format whose policy trees differ from today's (it
-            loads for evaluation and export, but training resumes only from the current
-            layout: :data:`RESUMABLE_FORMATS` and ``policies.compat.changes_tree``), other
-            seeds, or a policy config differing in some field (names them).
+        NotResumableError: (a ValueError) an older checkpoint format whose policy trees
+            differ from today's (it loads for evaluation and export, but training resumes only
+            from the current layout: :data:`RESUMABLE_FORMATS` and
+            ``policies.compat.changes_tree``), other seeds, or a policy config differing in
+            some field (names them).
     """
     fmt = meta.get("format")
     policy = str(meta.get("config", {}).get("policy"))
     if fmt != FORMAT and (
         fmt not in RESUMABLE_FORMATS or compat.changes_tree(policy, FORMAT_LAYOUTS[fmt])
     ):
-        raise ValueError(
+        raise NotResumableError(
             f"checkpoint at {where} has format {fmt!r}; resuming {policy} training needs "
             f"{FORMAT!r} (evaluate or export it, or retrain with --overwrite)"
         )
     if list(meta["seeds"]) != list(seeds):
-        raise ValueError(
+        raise NotResumableError(
             f"checkpoint at {where} was trained with seeds {meta['seeds']}, this run has seeds "
             f"{list(seeds)}"
         )
     stored = meta["config"]
     diff = sorted(k for k in set(stored) | set(config) if stored.get(k) != config.get(k))
     if diff:
-        raise ValueError(
+        raise NotResumableError(
             f"checkpoint at {where} has a different policy config (fields {diff}); resume with "
             "the same config or start a new run"
         )
@@ -416,10 +422,9 @@ def resume_newest_intact(mgr, restore) -> tuple[int, Any]:
 
 def _is_damage(e: Exception) -> bool:
     """Whether a ValueError/FileNotFoundError came from reading the files, not from this
-    package's deliberate checks of seeds, configs and formats (recognized by their words)."""
-    msg = str(e)
-    deliberate = ("different policy config", "trained with seeds", "resuming training needs")
-    return not any(d in msg for d in deliberate)
+    package's deliberate checks of formats, seeds, configs and the optimizer layout
+    (:class:`NotResumableError`)."""
+    return not isinstance(e, NotResumableError)
 
 
 def _check_finite_params(model_state: Mapping, where: str) -> None:

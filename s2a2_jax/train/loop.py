@@ -112,6 +112,7 @@ class FitLoop:
             "data_position": data_position,
             "batch_per_seed": self.batch_per_seed,
             "lr_scale": self.lr_scale,
+            "flat_optimizer": self.flat_optimizer,
             **self.extra_meta,
         }
         ckpt_lib.save_checkpoint(
@@ -129,7 +130,8 @@ class FitLoop:
         """``(state, opt_state, meta)`` of checkpoint ``step``, checked against this run.
 
         Raises:
-            ValueError: another format, other seeds or another policy config.
+            ValueError: another format, other seeds, another policy config or another
+                ``flat_optimizer`` setting.
         """
         meta = ckpt_lib.read_meta(mgr, step)
         ckpt_lib.check_resumable(
@@ -139,6 +141,14 @@ class FitLoop:
             config=config_to_dict(self.cfg),
             num_steps=num_steps,
         )
+        saved_flat = bool(meta.get("flat_optimizer", False))
+        if saved_flat != self.flat_optimizer:
+            form = {True: "one flattened vector", False: "one array per parameter"}
+            raise ckpt_lib.NotResumableError(
+                f"checkpoint at {mgr.directory}/{step} holds its optimizer state as "
+                f"{form[saved_flat]} (flat_optimizer={saved_flat}); this run has "
+                f"flat_optimizer={self.flat_optimizer}: resume with the checkpoint's setting"
+            )
         phase = int(meta.get("phase", 0))
         abstract_state = self._abstract_state()
         abstract_opt = self._abstract_opt(phase, num_steps)

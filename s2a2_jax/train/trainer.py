@@ -44,6 +44,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from flax import nnx
 
 from s2a2_jax.train.loop import FitLoop, TrainResult
@@ -98,6 +99,12 @@ class Trainer(FitLoop):
             the config carries stats.
         batch_per_seed: batches carry a leading seed axis ``(S, B, ...)`` (see module doc).
         devices: devices of the data mesh (default all); the global batch must divide evenly.
+        shard_params: split the large arrays of the state over the mesh (see module doc).
+        flat_optimizer: run the optimizer on all trainable parameters concatenated into one
+            vector (``optax.flatten``): the same updates in a few large kernels instead of a
+            few per parameter array (ACT's paper-preset step at batch 64 on an H200: 52.6 ->
+            47.1 ms, pipelined 54.3 -> 43.7 ms). Its optimizer state is that vector, so a run
+            resumes only with the setting it was saved with (stored in the checkpoint).
         lr_scale: multiplier on the preset's learning rates.
         grad_clip_norm: override of the preset's clip (``-1``: the preset's; None: off).
         phases: override of the config's phases (see ``step.phases_of``).
@@ -130,6 +137,7 @@ class Trainer(FitLoop):
         batch_per_seed: bool = False,
         devices: Sequence[jax.Device] | None = None,
         shard_params: bool = False,
+        flat_optimizer: bool = False,
         lr_scale: float = 1.0,
         grad_clip_norm: float | None = -1.0,
         phases: Sequence[Any] | None = None,
@@ -166,6 +174,7 @@ class Trainer(FitLoop):
         self.batch_per_seed = batch_per_seed
         self.mesh = make_mesh(devices)
         self.shard_params = bool(shard_params)
+        self.flat_optimizer = bool(flat_optimizer)
         self.lr_scale = lr_scale
         self.grad_clip_norm = grad_clip_norm
         self.progress = progress
@@ -201,6 +210,8 @@ class Trainer(FitLoop):
         opt = self._phase_optimizer(phase_index)
         length = max(end - start, 1)
         tx = make_optimizer(opt, length, lr_scale=self.lr_scale, grad_clip_norm=self.grad_clip_norm)
+        if self.flat_optimizer:
+            tx = optax.flatten(tx)
         tx = masked_optimizer(tx, self._abs_params, self.phases[phase_index].trainable)
         return tx, lr_schedule(opt, length, self.lr_scale), start
 
@@ -222,6 +233,7 @@ class Trainer(FitLoop):
             self.normalize,
             self.batch_per_seed,
             self.shard_params,
+            self.flat_optimizer,
             self.lr_scale,
             self.grad_clip_norm,
             self.phases,

@@ -164,3 +164,22 @@ def test_trainer_rejects_bad_arguments():
     tr = Trainer(cfg, devices=jax.devices()[:1], progress=False)
     with pytest.raises(ValueError, match="ran out"):
         tr.fit(iter(make_batches(cfg, 1)), 2)
+
+
+def test_flat_optimizer_makes_the_same_updates_and_resumes_only_as_saved(tmp_path):
+    """The optimizer on one flattened vector (both phases, the first masked to the head)
+    trains the same parameters as the per-array one; a checkpoint of one form does not resume
+    under the other."""
+    cfg = tiny_config(two_phase=True)
+    data = make_batches(cfg, 4)
+    tree = Trainer(cfg, seeds=(0, 1), **QUIET).fit(data, 4)
+    kw = dict(seeds=(0, 1), flat_optimizer=True, checkpoint_every=2, **QUIET)
+    flat = Trainer(cfg, run_dir=tmp_path, **kw).fit(data, 4)
+    assert_trees_close(flat.state.params, tree.state.params, atol=1e-6)
+    # the flat state is one vector per Adam moment, not one array per parameter
+    assert len(leaves(flat.opt_state)) < len(leaves(tree.opt_state))
+    assert load_checkpoint(tmp_path).meta["flat_optimizer"] is True
+    with pytest.raises(ValueError, match=r"one flattened vector \(flat_optimizer=True\); this"):
+        Trainer(cfg, run_dir=tmp_path, seeds=(0, 1), **QUIET).fit(data, 6, resume=True)
+    resumed = Trainer(cfg, run_dir=tmp_path, **kw).fit(data * 2, 6, resume=True)
+    assert resumed.step == 6
