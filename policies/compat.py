@@ -21,7 +21,6 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import jax
 import numpy as np
 
 LAYOUT_VERSION = 3
@@ -126,8 +125,16 @@ def _stack_layers(tree: dict[Any, Any], path: Sequence[str], axis: int) -> None:
     keys = sorted(node, key=lambda k: int(k))
     if [int(k) for k in keys] != list(range(len(keys))):
         raise ValueError(f"layers at {'.'.join(path)} are numbered {keys}, expected 0..n-1")
-    layers = [node[k] for k in keys]
-    parent[path[-1]] = {"stack": jax.tree.map(lambda *xs: np.stack(xs, axis=axis), *layers)}
+    parent[path[-1]] = {"stack": _stack_trees([node[k] for k in keys], axis)}
+
+
+def _stack_trees(trees: list, axis: int):
+    """The nested dicts ``trees`` (one structure) as one, each leaf the leaves stacked on
+    ``axis`` (plain dict recursion: this module is read by the torch-only export runner, which
+    does not import JAX)."""
+    if isinstance(trees[0], Mapping):
+        return {k: _stack_trees([t[k] for t in trees], axis) for k in trees[0]}
+    return np.stack([np.asarray(t) for t in trees], axis=axis)
 
 
 def upgrade_checkpoint(
