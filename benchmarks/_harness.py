@@ -171,6 +171,19 @@ def print_table(title: str, columns: list[str], rows: list[list[Any]]) -> None:
             print("  ".join(_fmt(v).rjust(n) for v, n in zip(r, w, strict=True)))
 
 
+def parse_policies(text: str) -> list[str]:
+    """Parses ``"act,pi0"`` into policy names, refusing an unknown one (names the allowed)."""
+    import policies
+
+    names = [n for n in text.split(",") if n.strip()]
+    for n in names:
+        if n not in policies.names():
+            raise ValueError(f"--policies: unknown policy {n!r} (allowed: {policies.names()})")
+    if not names:
+        raise ValueError(f"--policies must name at least one policy, got {text!r}")
+    return names
+
+
 def parse_batches(text: str) -> list[int]:
     """Parses ``"1,8,64"`` into ``[1, 8, 64]`` with a clear error."""
     try:

@@ -28,10 +28,10 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
-from flax import nnx  # noqa: E402
 
 import policies  # noqa: E402
-from benchmarks._harness import print_table, write_json  # noqa: E402
+from benchmarks._harness import parse_policies, print_table, write_json  # noqa: E402
+from benchmarks.policy_step import infer_program, memory_of  # noqa: E402
 from policies.pi0_blocks import LayerStack  # noqa: E402
 from s2a2_jax.train import Trainer  # noqa: E402
 
@@ -46,7 +46,6 @@ def count_ops(lowered) -> int:
 def program_row(lower, compile_too: bool) -> dict:
     """Lowering time and op count of ``lower()``; with ``compile_too`` its XLA compile time and
     memory per device."""
-    from benchmarks.policy_step import memory_of
 
     jax.clear_caches()  # a jitted step traced before (other layers setting) is not reused
     t0 = time.perf_counter()
@@ -71,15 +70,9 @@ def train_lowering(cfg, n_seeds: int, batch_size: int):
 
 
 def infer_lowering(cfg, batch_size: int):
-    """A thunk lowering ``sample_actions`` of one model at ``batch_size``."""
-    model = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
-    graphdef, state = nnx.split(model)
-    obs = jax.eval_shape(lambda k: cfg.fake_batch(batch_size, k)["obs"], jax.random.key(0))
-
-    def act(state, obs, key):
-        return nnx.merge(graphdef, state).sample_actions(obs, key)
-
-    return lambda: jax.jit(act).lower(state, obs, jax.random.key(0))
+    """A thunk lowering ``sample_actions`` of one model at ``batch_size`` (from shapes)."""
+    f, args = infer_program(cfg, batch_size, abstract=True)
+    return lambda: f.lower(*args)
 
 
 def main(argv=None) -> None:
@@ -106,10 +99,10 @@ def main(argv=None) -> None:
             p.error(f"{name} must be >= 1, got {v}")
     if a.n_seeds < 1:
         p.error(f"--n-seeds must be >= 1, got {a.n_seeds}")
-    names = [x for x in a.policies.split(",") if x]
-    for name in names:
-        if name not in policies.names():
-            p.error(f"--policies: unknown policy {name!r} (allowed: {', '.join(policies.names())})")
+    try:
+        names = parse_policies(a.policies)
+    except ValueError as e:
+        p.error(str(e))
 
     payload = {
         "preset": a.preset,

@@ -134,9 +134,8 @@ def _train_program(cfg, batch_size, flat_optimizer=False, n_seeds=1, abstract=Fa
     """
     opt = make_optimizer(cfg, flat_optimizer)
     grad_fn = jax.value_and_grad(base.loss_fn, argnums=1, has_aux=True)
-    batch = jax.eval_shape(lambda k: cfg.fake_batch(batch_size, k), jax.random.key(1))
-    if not abstract:
-        batch = cfg.fake_batch(batch_size, jax.random.key(1))
+    fake = lambda k: cfg.fake_batch(batch_size, k)
+    batch = jax.eval_shape(fake, jax.random.key(1)) if abstract else fake(jax.random.key(1))
     graph = {}
 
     def init_one(key):
@@ -226,18 +225,20 @@ def _pipelined(run, n: int) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def _infer_program(cfg, batch_size):
-    """The jitted ``sample_actions`` of one model and its arguments."""
-    model = cfg.create(jax.random.key(0))
-    graphdef, params, rest = base.split(model)
-    obs = cfg.fake_obs(batch_size, jax.random.key(1))
+def infer_program(cfg, batch_size, abstract=False):
+    """The jitted ``sample_actions`` of one model and its arguments (shapes only with
+    ``abstract``: nothing allocated)."""
+    create = lambda: cfg.create(jax.random.key(0))
+    graphdef, params, rest = base.split(nnx.eval_shape(create) if abstract else create())
+    fake = lambda k: cfg.fake_obs(batch_size, k)
+    obs = jax.eval_shape(fake, jax.random.key(1)) if abstract else fake(jax.random.key(1))
     f = jax.jit(lambda p, r, o, k: base.sample_fn(graphdef, p, r, o, k))
     return f, (params, rest, obs, jax.random.key(2))
 
 
 def bench_infer(cfg, batch_size, n_repeat):
     """Times one chunk's inference: ``(times, flops, count)``."""
-    f, args = _infer_program(cfg, batch_size)
+    f, args = infer_program(cfg, batch_size)
     count = _count(f, *args)
     t0 = time.perf_counter()
     compiled = f.lower(*args).compile()
@@ -251,20 +252,17 @@ def bench_infer(cfg, batch_size, n_repeat):
 def count_rows(cfg, train_batches, infer_batches, flat_optimizer, n_seeds, skip_infer):
     """Matmul FLOPs of the training step and inference at every batch size, from shapes
     alone (traced, not compiled or run: ``--count-only``)."""
-    rows = []
+    programs = []
     for b in train_batches:
         jstep, args, batch, key, _ = _train_program(cfg, b, flat_optimizer, n_seeds, True)
-        c = matmul_flops(jstep, *args, batch, key)
-        rows.append(dict(kind="train", batch=b, n_seeds=n_seeds, matmul_flops=c.flops))
-        rows[-1]["unknown_trip_loops"] = c.while_loops
+        programs.append(("train", b, jstep, (*args, batch, key)))
     for b in [] if skip_infer else infer_batches:
-        model = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
-        graphdef, params, rest = base.split(model)
-        obs = jax.eval_shape(lambda k, b=b: cfg.fake_obs(b, k), jax.random.key(1))
-        f = jax.jit(lambda p, r, o, k, g=graphdef: base.sample_fn(g, p, r, o, k))
-        c = matmul_flops(f, params, rest, obs, jax.random.key(2))
-        rows.append(dict(kind="infer", batch=b, matmul_flops=c.flops))
-        rows[-1]["unknown_trip_loops"] = c.while_loops
+        programs.append(("infer", b, *infer_program(cfg, b, abstract=True)))
+    rows = []
+    for kind, b, fn, args in programs:
+        c = matmul_flops(fn, *args)
+        row = dict(kind=kind, batch=b, matmul_flops=c.flops, unknown_trip_loops=c.while_loops)
+        rows.append(row | ({"n_seeds": n_seeds} if kind == "train" else {}))
     return rows
 
 

@@ -42,7 +42,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import policies  # noqa: E402
-from benchmarks._harness import print_table, write_json  # noqa: E402
+from benchmarks._harness import parse_policies, print_table, write_json  # noqa: E402
 from s2a2_jax.train import Trainer  # noqa: E402
 from s2a2_jax.train.mesh import bytes_per_device  # noqa: E402
 
@@ -117,10 +117,10 @@ def main(argv=None) -> None:
     sizes = [n for n in MESH_SIZES if n <= len(devices)]
     if a.compile and a.batch % sizes[-1]:
         p.error(f"--batch must divide by the {sizes[-1]} devices of the mesh, got {a.batch}")
-    names = [n for n in a.policies.split(",") if n]
-    for n in names:
-        if n not in policies.names():
-            p.error(f"unknown policy {n!r}; choose from {policies.names()}")
+    try:
+        names = parse_policies(a.policies)
+    except ValueError as e:
+        p.error(str(e))
     payload = {
         "preset": a.preset,
         "condition": a.condition,
