@@ -57,6 +57,9 @@ RUN_PRESETS: tuple[str, ...] = get_args(RunPreset)
 LrSchedule = Literal["preset", "constant", "cosine", "warmup", "cosine_decay"]
 #: ``--lr-schedule`` choices: the policy preset's schedule, or one of the optimizer's.
 LR_SCHEDULES: tuple[str, ...] = get_args(LrSchedule)
+SamplerChoice = Literal["auto", "host", "device"]
+#: ``--sampler`` choices: where training batches are gathered.
+SAMPLERS: tuple[str, ...] = get_args(SamplerChoice)
 
 #: The largest --image-size (px): the paper uses 224; 512 px already needs several GiB per
 #: stored episode and per batch, larger sizes exhaust memory after minutes of work.
@@ -69,7 +72,7 @@ AFTER_TRAIN: tuple[str, ...] = ("eval", "analyze", "export")
 #: the run's saved config.
 SAFE_AFTER_TRAIN = frozenset(
     "stage data_dir out_dir run_name resume overwrite eval_episodes eval_steps video_episodes "
-    "export_dir setup table sweep shard_params flat_optimizer".split()
+    "export_dir setup table sweep shard_params flat_optimizer sampler".split()
 )
 
 #: Paper (Appendix, simulation setup): demonstrations and training steps per task.
@@ -301,6 +304,11 @@ class RunConfig:
     """Run the optimizer on all parameters concatenated into one vector: the same updates in a
     few large kernels instead of a few per parameter array (ACT's paper-preset step at batch 64:
     10-20 % faster on an H200). A run resumes only with the setting it started with."""
+    sampler: Annotated[SamplerChoice, choice_arg("sampler", SAMPLERS)] = "auto"
+    """Where training batches are gathered: host (threads decompress the sampled frames and send
+    float32 batches), device (the dataset loaded once into the accelerator's memory, still
+    quantized, and each batch gathered there: the same batches), or auto (device when the
+    dataset takes at most a quarter of the device's memory, at most 2 GiB on a CPU backend)."""
     video_episodes: Annotated[int | None, _flag("video_episodes", "INT")] = None
     """Evaluation episodes written to the run's video (0 to skip)."""
     export_dir: str = ""

@@ -323,7 +323,11 @@ def stage_train(cfg: RunConfig):
     seeds = list(range(cfg.seed, cfg.seed + cfg.n_seeds))
     out.mkdir(parents=True, exist_ok=True)
     split, validator = holdout.setup(cfg, ds, pcfg, out)
-    sampler = data.Sampler(
+    from s2a2_jax.data import device_sampler
+
+    where = device_sampler.choose_sampler(cfg.sampler, split.train, pcfg.obs_keys)
+    t_load = time.perf_counter()
+    sampler = (device_sampler.DeviceSampler if where == "device" else data.Sampler)(
         split.train,
         pcfg.obs_keys,
         cfg.batch_size,
@@ -334,6 +338,11 @@ def stage_train(cfg: RunConfig):
         # Seeds of a multi-seed run are independent runs: each draws its own batches.
         seeds=seeds if len(seeds) > 1 else None,
     )
+    if where == "device":
+        workspace.console().print(
+            f"[bold]train[/] sampler: the dataset's {sampler.nbytes / 1e9:.2f} GB loaded onto "
+            f"{sampler.device} in {time.perf_counter() - t_load:.1f} s"
+        )
     workspace.save_run_config(cfg)
     eval_fn = None
     if cfg.eval_every:
@@ -377,7 +386,7 @@ def stage_train(cfg: RunConfig):
     workspace.console().print(
         f"[bold]train[/] {cfg.policy} ({cfg.policy_preset}) / {cfg.condition} on {cfg.task}: "
         f"{len(split.train)} demos ({len(split.val_positions)} held out), "
-        f"{sampler.n_steps} steps, batch {cfg.batch_size}, {steps_text}, "
+        f"{sampler.n_steps} steps, batch {cfg.batch_size}, {steps_text}, {where} sampler, "
         f"seeds {seeds}, devices {jax.device_count()}"
     )
     t0 = time.perf_counter()

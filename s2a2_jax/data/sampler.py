@@ -127,7 +127,10 @@ class Sampler:
             "action_is_pad": np.stack([b["action_is_pad"] for b in per_seed]),
         }
 
-    def _batch(self, seed: int, i: int) -> dict:
+    def indices(self, seed: int, i: int):
+        """Which stored steps batch ``i`` of ``seed`` reads: ``(episode (B,), obs_idx (B, n_obs),
+        act_idx (B, horizon), action_is_pad (B, horizon))``, the step indices within each
+        episode (:func:`window_indices`). Deterministic in ``seed`` and ``i``."""
         rng = np.random.default_rng([seed, i])
         flat = rng.integers(0, self.n_steps, size=self.batch_size)
         ep = np.searchsorted(self._cum, flat, side="right") - 1
@@ -135,6 +138,10 @@ class Sampler:
         obs_idx, act_idx, pad = window_indices(
             t, self._lengths[ep], self.n_obs, self.horizon, self.exec_start
         )
+        return ep, obs_idx, act_idx, pad
+
+    def _batch(self, seed: int, i: int) -> dict:
+        ep, obs_idx, act_idx, pad = self.indices(seed, i)
         obs: dict[str, list] = {k: [] for k in self.obs_keys}
         actions = []
         for b in range(self.batch_size):

@@ -125,9 +125,12 @@ def batch_sharding(mesh: Mesh, per_seed: bool = False) -> NamedSharding:
 
 
 def host_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
-    """Host numpy view of a batch (float64 -> float32; every other dtype kept)."""
+    """Host numpy view of a batch (float64 -> float32; every other dtype kept); ``jax.Array``
+    leaves (a batch gathered on the device) stay where they are."""
 
     def conv(x):
+        if isinstance(x, jax.Array):
+            return x
         a = np.asarray(x)
         return a.astype(np.float32) if a.dtype == np.float64 else a
 
@@ -168,6 +171,6 @@ def shard_batch(
                 f"global batch size {global_b} (batch{jax.tree_util.keystr(path)}) must be "
                 f"divisible by the {n_dev} devices of the data mesh"
             )
-    if jax.process_count() == 1:  # one batched transfer of the whole tree
+    if jax.process_count() == 1:  # one batched transfer (device arrays: moved on the devices)
         return jax.device_put(host, sharding)
     return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, x), host)

@@ -96,3 +96,38 @@ def test_one_independent_stream_per_seed(make_dataset):
     it.close()
     with pytest.raises(ValueError, match="distinct"):
         data.Sampler(ds, keys, batch_size=4, n_obs=1, horizon=3, seeds=(1, 1))
+
+
+def test_device_sampler_gives_the_host_samplers_batches(make_dataset):
+    """The device-resident dataset gathers the stored steps the host sampler reads (the same
+    indices), dequantized to the same values, for one seed and a seed axis; its iterator
+    resumes at a batch index; a dataset over its byte limit is refused naming the sizes."""
+    from s2a2_jax.data.device_sampler import DeviceSampler, choose_sampler, dataset_bytes
+
+    root, _ = make_dataset(lengths=(5, 7, 4))
+    ds = data.Dataset(root)
+    keys = ("rgb", "spatial_map", "spectrogram", "state")
+    for kw in ({"seed": 3}, {"seeds": (5, 6, 7)}):
+        host = data.Sampler(ds, keys, batch_size=6, n_obs=2, horizon=4, exec_start=1, **kw)
+        dev = DeviceSampler(ds, keys, batch_size=6, n_obs=2, horizon=4, exec_start=1, **kw)
+        for i in (0, 3):
+            want, got = host.batch(i), dev.batch(i)
+            for k in keys:
+                assert got["obs"][k].shape == want["obs"][k].shape
+                assert got["obs"][k].dtype == np.float32
+                np.testing.assert_allclose(
+                    got["obs"][k], want["obs"][k], rtol=1e-6, atol=0, err_msg=k
+                )
+            np.testing.assert_array_equal(got["actions"], want["actions"])
+            np.testing.assert_array_equal(got["action_is_pad"], want["action_is_pad"])
+        it = dev.iterate(start=3)
+        np.testing.assert_array_equal(next(it)["actions"], host.batch(3)["actions"])
+    # Stored uint8 frames and maps, float32 ranges, states and actions: 16 steps in all.
+    per_step = 2 * 8 * 8 * 3 + 8 * 8 * 4 + 4 * 2 * 4 + 8 * 8 + 2 * 4 + 9 * 4 + 9 * 4
+    assert dataset_bytes(ds, keys) == 16 * per_step == dev.nbytes
+    with pytest.raises(data.DatasetError, match="do not fit.*--sampler host"):
+        DeviceSampler(ds, keys, 2, 1, 2, max_bytes=1000)
+    assert choose_sampler("auto", ds, keys) == "device"  # a few kB on the CPU backend
+    assert choose_sampler("host", ds, keys) == "host"
+    with pytest.raises(ValueError, match="auto, host, device.*'gpu'"):
+        choose_sampler("gpu", ds, keys)
