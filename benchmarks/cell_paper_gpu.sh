@@ -2,17 +2,18 @@
 # One results-table cell at the paper's scale, stage by stage (L&I, ACT, s2a2 by default):
 #
 #   bash benchmarks/cell_paper_gpu.sh OUTDIR [STAGES]
-#   e.g. STEPS=1500 SAMPLERS="host device" bash benchmarks/cell_paper_gpu.sh $OUT "collect train eval"
+#   e.g. STEPS=1000 VARIANTS="device host device_bf16_flat" bash benchmarks/cell_paper_gpu.sh $OUT "collect train eval"
 #
 # collect: the paper's dataset (``--preset paper``: 200 demonstrations of up to 700 steps at
 #   224 px for L&I, 128 episodes collected at once), written to ./data/paper; its wall time is
 #   the stage's (compile included).
 # train: $STEPS (default 1500) steps of the paper's training run (batch 8 per seed, 3 vmapped
-#   seeds, the paper's step count replaced by $STEPS only) once per sampler of $SAMPLERS
-#   (``--sampler``: host threads or the device-resident dataset), each with the GPU's
+#   seeds, the paper's step count replaced by $STEPS only) once per variant of $VARIANTS
+#   (``--sampler``: host threads or the device-resident dataset; _bf16: bf16 compute; _flat:
+#   the flat optimizer), each with the GPU's
 #   utilization sampled by nvidia-smi every 200 ms; the steps/s of its log intervals after the
 #   first (which holds the compile) give the time the paper's step count would take.
-# eval: the first sampler's run evaluated as the paper does (100 episodes x 3 seeds of up to 700
+# eval: the first variant's run evaluated as the paper does (100 episodes x 3 seeds of up to 700
 #   steps, ``--preset paper``), wall time per stage from train.py's own record.
 # Each stage's log and record land in OUTDIR/cell/ at once; the dataset and runs stay on the
 # machine ($DATA_DIR, $RUNS_DIR, default ./data/paper, ./runs/paper: a warm machine keeps them), so a later call continues
@@ -23,7 +24,7 @@ out="${1:?OUTDIR}"
 stages="${2:-collect train eval}"
 task="${TASK:-li}" policy="${POLICY:-act}" cond="${CONDITION:-s2a2}"
 steps="${STEPS:-1500}"
-samplers="${SAMPLERS:-device host}"
+variants="${VARIANTS:-device host}"
 source benchmarks/device_env.sh
 export S2A2_COMMIT="${S2A2_COMMIT:-$(git rev-parse --short HEAD 2>/dev/null || echo unknown)}"
 work="$out/cell"
@@ -43,23 +44,29 @@ for stage in $stages; do
       du -sb "$data" 2>/dev/null | tee "$work/dataset_bytes.txt"
       ;;
     train)
-      for s in $samplers; do
-        name="${task}_${policy}_${cond}_${s}"
+      for v in $variants; do
+        # A variant is a sampler, then optional _bf16 (--model.dtype bfloat16) and _flat
+        # (--flat-optimizer): device, host, device_bf16_flat, ...
+        s="${v%%_*}" extra=()
+        [[ "$v" == *_bf16* ]] && extra+=(--model.dtype bfloat16)
+        [[ "$v" == *_flat* ]] && extra+=(--flat-optimizer)
+        name="${task}_${policy}_${cond}_${v}"
         nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader \
-          -lms 200 > "$work/util_$s.csv" 2>/dev/null &
+          -lms 200 > "$work/util_$v.csv" 2>/dev/null &
         smi=$!
         python3 train.py --stage train "${common[@]}" --policy "$policy" --condition "$cond" \
           --steps "$steps" --checkpoint-every "$steps" --val-every 0 --log-every 100 \
-          --sampler "$s" --run-name "$name" --resume 2>&1 | clean > "$work/train_$s.log"
+          --sampler "$s" "${extra[@]}" --run-name "$name" --resume 2>&1 | clean \
+          > "$work/train_$v.log"
         kill "$smi" 2>/dev/null
-        tail -3 "$work/train_$s.log"
-        cp "$runs/$name"/metrics.jsonl "$work/metrics_$s.jsonl" 2>/dev/null
-        cp "$runs/$name"/summary.json "$work/summary_train_$s.json" 2>/dev/null
+        tail -3 "$work/train_$v.log"
+        cp "$runs/$name"/metrics.jsonl "$work/metrics_$v.jsonl" 2>/dev/null
+        cp "$runs/$name"/summary.json "$work/summary_train_$v.json" 2>/dev/null
       done
       ;;
     eval)
-      s="${samplers%% *}"
-      name="${task}_${policy}_${cond}_${s}"
+      v="${variants%% *}"
+      name="${task}_${policy}_${cond}_${v}"
       python3 train.py --stage eval "${common[@]}" --policy "$policy" --condition "$cond" \
         --steps "$steps" --run-name "$name" 2>&1 | clean > "$work/eval.log"
       tail -6 "$work/eval.log"

@@ -330,6 +330,8 @@ class FitLoop:
             timing = {
                 "steps_per_s": run.n_log / max(dt, 1e-9),
                 "elapsed_s": time.perf_counter() - run.t_start,
+                # Wall-clock, to line the log up with outside records (GPU utilization samples).
+                "time_unix": time.time(),
             }
             run.logger.log("train", run.step, self.phases[run.phase].name, metrics, timing)
         if self.validator is not None:

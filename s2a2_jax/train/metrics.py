@@ -210,7 +210,7 @@ class MetricsLogger:
 
 
 def _is_metric(key: str, value: Any) -> bool:
-    return key not in ("step", "seed") and isinstance(value, float)
+    return key not in ("step", "seed", "time_unix") and isinstance(value, float)
 
 
 #: Environment variable choosing an experiment tracker for :class:`MetricsLogger`.
