@@ -31,8 +31,6 @@ if TYPE_CHECKING:
 
 #: Share of the device's memory the dataset may take when ``--sampler auto`` chooses.
 AUTO_MEMORY_SHARE = 0.25
-#: Largest dataset ``--sampler auto`` keeps in a CPU process's memory as a "device" dataset.
-AUTO_CPU_BYTES = 2 * 1024**3
 
 
 def fields_of(obs_keys: Sequence[str]) -> tuple[str, ...]:
@@ -66,9 +64,11 @@ def device_memory_limit(device: jax.Device) -> int | None:
 def choose_sampler(choice: str, dataset: Dataset, obs_keys: Sequence[str], device=None) -> str:
     """``host`` or ``device`` for ``--sampler choice`` (``auto``, ``host`` or ``device``).
 
-    ``auto`` picks ``device`` when this is a single-process run and the dataset takes at most
-    :data:`AUTO_MEMORY_SHARE` of the device's memory (on a CPU backend: at most
-    :data:`AUTO_CPU_BYTES`), else ``host``.
+    ``auto`` picks ``device`` on an accelerator (GPU, TPU) of a single-process run when the
+    dataset takes at most :data:`AUTO_MEMORY_SHARE` of its memory, else ``host``. On a CPU
+    backend it picks ``host``: there the step is compute-bound and both samplers train at the
+    same rate (ACT, quick preset, 2 cores: 18-20 steps/s either way), and the host sampler
+    needs no copy of the dataset in memory.
 
     Raises:
         ValueError: an unknown choice; ``device`` in a multi-process run.
@@ -85,11 +85,10 @@ def choose_sampler(choice: str, dataset: Dataset, obs_keys: Sequence[str], devic
     if jax.process_count() > 1:
         return "host"
     device = device or jax.local_devices()[0]
-    need = dataset_bytes(dataset, obs_keys)
     limit = device_memory_limit(device)
     if device.platform == "cpu" or limit is None:
-        return "device" if need <= AUTO_CPU_BYTES else "host"
-    return "device" if need <= AUTO_MEMORY_SHARE * limit else "host"
+        return "host"
+    return "device" if dataset_bytes(dataset, obs_keys) <= AUTO_MEMORY_SHARE * limit else "host"
 
 
 def _load_field(dataset: Dataset, name: str, starts: np.ndarray, pool) -> np.ndarray:

@@ -173,6 +173,32 @@ def test_val_loss_falls_and_stays_above_train_loss_for_every_seed(tmp_path):
     assert report.plot_run(out) == [out / "loss.png"]
 
 
+def test_device_sampler_trains_the_host_samplers_run(tmp_path):
+    """Two seeds trained from batches gathered on the device end where the host sampler's run
+    ends (the same batches through the Trainer, device arrays passed through as they are)."""
+    from s2a2_jax.data.device_sampler import DeviceSampler
+
+    ds = _write_dataset(tmp_path / "ds", [12] * 4, noise=0.2, marker=False)
+    cfg = _tiny(ds)
+    kw = dict(seeds=(0, 1))
+    host = data.Sampler(ds, cfg.obs_keys, 4, 1, cfg.horizon, workers=1, **kw)
+    dev = DeviceSampler(ds, cfg.obs_keys, 4, 1, cfg.horizon, **kw)
+    ends = []
+    for sampler in (host, dev):
+        tr = Trainer(cfg, seeds=(0, 1), progress=False, tensorboard=False, batch_per_seed=True)
+        ends.append(tr.fit(sampler.iterate, 12).state.params)
+    init = Trainer(cfg, seeds=(0, 1), progress=False, tensorboard=False).init().params
+
+    def gap(a, b):
+        return max(
+            float(np.abs(np.asarray(x) - np.asarray(y)).max())
+            for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+        )
+
+    assert gap(*ends) < 1e-5
+    assert gap(init, ends[1]) > 1e-3  # it trained
+
+
 def test_stage_train_holds_out_and_logs_val(tmp_path, monkeypatch):
     """The run path (``--val-episodes``, ``--val-every``, split.json, named action dimensions,
     loss.png) on the ci preset, with the tiny policy in place of ACT to keep it cheap."""
@@ -187,6 +213,7 @@ def test_stage_train_holds_out_and_logs_val(tmp_path, monkeypatch):
         steps=10,
         image_size=16,
         val_every=5,
+        sampler="device",  # the run path of the device-resident dataset (auto: host on a CPU)
         data_dir=str(tmp_path / "data"),
         out_dir=str(tmp_path / "runs"),
     )

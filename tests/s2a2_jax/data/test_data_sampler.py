@@ -127,7 +127,21 @@ def test_device_sampler_gives_the_host_samplers_batches(make_dataset):
     assert dataset_bytes(ds, keys) == 16 * per_step == dev.nbytes
     with pytest.raises(data.DatasetError, match="do not fit.*--sampler host"):
         DeviceSampler(ds, keys, 2, 1, 2, max_bytes=1000)
-    assert choose_sampler("auto", ds, keys) == "device"  # a few kB on the CPU backend
+    assert choose_sampler("auto", ds, keys) == "host"  # on a CPU backend
+    assert choose_sampler("device", ds, keys) == "device"
+
+    class Gpu:  # an accelerator of a given memory
+        platform = "gpu"
+
+        def __init__(self, limit):
+            self.limit = limit
+
+        def memory_stats(self):
+            return {"bytes_limit": self.limit}
+
+    need = dataset_bytes(ds, keys)
+    assert choose_sampler("auto", ds, keys, Gpu(4 * need)) == "device"
+    assert choose_sampler("auto", ds, keys, Gpu(4 * need - 4)) == "host"
     assert choose_sampler("host", ds, keys) == "host"
     with pytest.raises(ValueError, match="auto, host, device.*'gpu'"):
         choose_sampler("gpu", ds, keys)
