@@ -9,6 +9,9 @@ standard library (no simulator, no audio, no pipeline; jax only when a jax array
 * :mod:`~s2a2_jax.data.stats`: normalization statistics (``stats.npz``).
 * :mod:`~s2a2_jax.data.format`: atomic writes of records and episodes, :class:`Dataset`.
 * :mod:`~s2a2_jax.data.sampler`: :func:`window_indices` and the prefetching :class:`Sampler`.
+* :mod:`~s2a2_jax.data.device_sampler`: :class:`DeviceSampler`, the same batches gathered on
+  the accelerator from the dataset held in its memory. It imports JAX, so it is not imported
+  here: ``from s2a2_jax.data.device_sampler import DeviceSampler``.
 * :mod:`~s2a2_jax.data.split`: held-out demonstrations (a deterministic episode split, a view of
   some episodes, the fixed validation batches).
 
