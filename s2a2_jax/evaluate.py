@@ -429,6 +429,92 @@ def evaluate(
             k_: np.concatenate([o["frames"][k_] for o in outs if k_ in o["frames"]], axis=1)
             for k_ in outs[0]["frames"]
         }
+    return _result(out, n_episodes, n_video, record_latents, record_trace)
+
+
+def seed_rollout(rollout):
+    """``rollout`` (:func:`make_rollout`'s) over a leading seed axis of ``params`` and ``rest``:
+    every seed's policy on the same episodes (the keys are shared), all seeds' environments
+    stepped as one batch. Jit it with ``graphdef`` static, like the rollout."""
+
+    def fn(graphdef, params, rest, keys, reset_keys=None):
+        one = lambda p, r: rollout(graphdef, p, r, keys, reset_keys)
+        return jax.vmap(one)(params, rest)
+
+    return fn
+
+
+def evaluate_seeds(
+    pipeline,
+    cfg,
+    model_states,
+    key: jax.Array,
+    n_episodes: int = 100,
+    n_steps: int = 700,
+    compiled=None,
+    vmapped: bool | None = None,
+    on_episodes=None,
+) -> list[EvalResult]:
+    """:func:`evaluate` for several seeds of one policy on the same ``n_episodes`` episodes.
+
+    Where the episodes of one seed leave the accelerator idle (100 episodes fill a fraction of a
+    GPU), the seeds run as one rollout (:func:`seed_rollout`) of ``n_seeds x n_episodes``
+    environments; each seed's result is the one :func:`evaluate` gives it alone (the same keys,
+    the same episodes). No video frames are kept.
+
+    Args:
+        pipeline, cfg, key, n_episodes, n_steps: as for :func:`evaluate`.
+        model_states: ``(graphdef, params, rest)`` whose ``params`` and ``rest`` carry a leading
+            seed axis (a multi-seed :class:`~s2a2_jax.train.step.TrainState`'s).
+        compiled: a ``jax.jit(seed_rollout(make_rollout(...)), static_argnums=0)`` to reuse.
+        vmapped: run the seeds as one rollout (None: everywhere but on the CPU, where
+            :func:`evaluate` runs one episode per call and the seeds run one after another).
+        on_episodes: as for :func:`evaluate`, counting the episodes of all seeds.
+
+    Returns:
+        One :class:`EvalResult` per seed.
+    """
+    if n_episodes < 1 or n_steps < 1:
+        raise ValueError(f"n_episodes and n_steps must be >= 1, got {n_episodes}, {n_steps}")
+    graphdef, params, rest = model_states
+    n_seeds = {int(x.shape[0]) for x in jax.tree.leaves((params, rest))}
+    if len(n_seeds) != 1:
+        raise ValueError(f"params and rest must share one leading seed axis, got {n_seeds}")
+    (n_seeds,) = n_seeds
+    if vmapped is None:
+        vmapped = jax.default_backend() != "cpu"
+    if not vmapped:
+        results = []
+        for s in range(n_seeds):
+            one = jax.tree.map(lambda x, s=s: x[s], (params, rest))
+            done = s * n_episodes
+            results.append(
+                evaluate(
+                    pipeline,
+                    cfg,
+                    (graphdef, *one),
+                    key,
+                    n_episodes=n_episodes,
+                    n_steps=n_steps,
+                    on_episodes=None
+                    if on_episodes is None
+                    else lambda d, _t, done=done: on_episodes(done + d, n_seeds * n_episodes),
+                )
+            )
+        return results
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes))
+    fn = compiled or jax.jit(seed_rollout(make_rollout(pipeline, cfg, n_steps)), static_argnums=0)
+    out = jax.device_get(fn(graphdef, params, rest, keys))
+    if on_episodes is not None:
+        on_episodes(n_seeds * n_episodes, n_seeds * n_episodes)
+    return [
+        _result(jax.tree.map(lambda x, s=s: x[s], out), n_episodes, 0, False, False)
+        for s in range(n_seeds)
+    ]
+
+
+def _result(out: dict, n_episodes: int, n_video: int, record_latents: bool, record_trace: bool):
+    """The :class:`EvalResult` of a rollout's host outputs."""
     success = np.asarray(out["success"], bool)
     k = int(success.sum())
     records = [

@@ -203,7 +203,37 @@ class _Evaluator:
 
     def __init__(self, cfg: RunConfig, pcfg, pipeline, n_video: int = 0):
         self.cfg, self.pcfg, self.pipeline, self.n_video = cfg, pcfg, pipeline, n_video
-        self._fn = None
+        self._fn = self._fn_seeds = None
+
+    def seeds(self, graphdef, params, rest, key) -> list:
+        """Every seed of ``params`` / ``rest`` (leading seed axis) on the same episodes, as one
+        rollout on an accelerator (``evaluate.evaluate_seeds``; no video), compiled once."""
+        import jax
+        from flax import nnx
+
+        from s2a2_jax import evaluate as ev
+
+        if jax.default_backend() == "cpu":  # one episode per call, seed after seed
+            return [
+                self(nnx.merge(graphdef, p, r), key)
+                for p, r in (
+                    jax.tree.map(lambda x, s=s: x[s], (params, rest))
+                    for s in range(jax.tree.leaves(params)[0].shape[0])
+                )
+            ]
+        if self._fn_seeds is None:
+            rollout = ev.make_rollout(self.pipeline, self.pcfg, self.cfg.eval_episode_steps)
+            self._fn_seeds = jax.jit(ev.seed_rollout(rollout), static_argnums=0)
+        return ev.evaluate_seeds(
+            self.pipeline,
+            self.pcfg,
+            (graphdef, params, rest),
+            key,
+            n_episodes=self.cfg.eval_episodes,
+            n_steps=self.cfg.eval_episode_steps,
+            compiled=self._fn_seeds,
+            vmapped=True,
+        )
 
     def __call__(self, model, key, progress: bool = False):
 
@@ -353,8 +383,8 @@ def stage_train(cfg: RunConfig):
             # The rollout compiles at the first evaluation only (``_Evaluator``): the later
             # ones log xla_compiles 0.
             with CompileStats() as comp:
-                for i in range(len(seeds)):
-                    res = evaluator(tr.model(state, i), jax.random.key(10_000 + cfg.seed))
+                key = jax.random.key(10_000 + cfg.seed)
+                for res in evaluator.seeds(tr.graphdef, state.params, state.rest, key):
                     rates.append(res.success_rate)
                     lows.append(res.ci95[0])
                     highs.append(res.ci95[1])

@@ -152,3 +152,69 @@ def test_trace_records_every_step_of_every_episode():
     assert ended.any()
     for i in np.nonzero(ended)[0]:
         assert np.all(x[i, res.steps_to_done[i] - 1 :] == x[i, -1])
+
+
+class _PolicyPipeline(_ToyPipeline):
+    """The toy line driven by a policy's first action dimension (``x += 0.03 (1 + tanh(a0))``:
+    a fast policy may step past its goal's window and fail past 2.0), with
+    observations in a policy config's shapes that change with ``x`` and the goal."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+
+    def _state(self, x, goal):
+        ps = super()._state(x, goal)
+        cfg = self.cfg
+        (h, w), (mh, mw), (sh, sw) = cfg.image_hw, cfg.map_hw, cfg.spec_hw
+        ramp = jnp.linspace(0.0, 1.0, h * w * 3).reshape(h, w, 3)
+        img = (ramp + x + goal) % 1.0
+        obs = {
+            "rgb": (jnp.stack([img, 1.0 - img]) * 255.0).astype(jnp.uint8),
+            "spatial_map": jnp.sin(jnp.arange(mh * mw * cfg.n_map_channels) * goal + x).reshape(
+                mh, mw, cfg.n_map_channels
+            ),
+            "spectrogram": jnp.cos(jnp.arange(sh * sw) * 0.1 * (1 + goal) + x).reshape(sh, sw),
+            "state": jnp.sin(jnp.arange(cfg.d_state) + 4.0 * goal) + x,
+            "pos": jnp.stack([x, goal]),
+        }
+        return ps.replace(obs=obs)
+
+    def step(self, ps, action):
+        x, goal = ps.obs["pos"]
+        x = jnp.where(ps.env.done > 0, x, x + 0.03 * (1.0 + jnp.tanh(action[0])))
+        new = self._state(x, goal)
+        return new.replace(
+            env=new.env.replace(done=jnp.maximum(new.env.done, ps.env.done))
+        ), new.obs
+
+
+def test_seeds_in_one_rollout_equal_each_seed_alone():
+    """Three seeds' policies stepped as one vmapped rollout give each seed the outcome, end step
+    and records that evaluating it alone on the same episodes gives (and the seeds differ, so a
+    rollout that ran one seed's parameters for all would fail)."""
+    import policies
+    from policies import base
+
+    cfg = policies.config(
+        "act", "ci", "s2a2", image_norm="identity", state_norm="identity",
+        action_norm="identity", temporal_ensemble_coeff=None, n_action_steps=2,
+    )  # fmt: skip
+    pipe = _PolicyPipeline(cfg)
+    splits = [base.split(cfg.create(jax.random.key(s))) for s in range(3)]
+    graphdef = splits[0][0]
+    params, rest = (
+        jax.tree.map(lambda *x: jnp.stack(x), *(sp[j] for sp in splits)) for j in (1, 2)
+    )
+    key, n, t = jax.random.key(4), 5, 40
+    together = ev.evaluate_seeds(pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=True)
+    assert len(together) == 3
+    for s, res in enumerate(together):
+        alone = ev.evaluate(pipe, cfg, splits[s], key, n_episodes=n, n_steps=t)
+        np.testing.assert_array_equal(res.success, alone.success)
+        np.testing.assert_array_equal(res.steps_to_done, alone.steps_to_done)
+        for a, b in zip(res.records, alone.records, strict=True):
+            np.testing.assert_allclose(a.pop("target_pos"), b.pop("target_pos"), rtol=1e-5)
+            assert a == b
+    assert len({tuple(r.steps_to_done) for r in together}) > 1, "the seeds acted alike"
+    with pytest.raises(ValueError, match="leading seed axis"):
+        ev.evaluate_seeds(pipe, cfg, (graphdef, params, splits[0][2]), key, n, t, vmapped=True)
