@@ -15,6 +15,8 @@
 #   first (which holds the compile) give the time the paper's step count would take.
 # eval: the first variant's run evaluated as the paper does (100 episodes x 3 seeds of up to 700
 #   steps, ``--preset paper``), wall time per stage from train.py's own record.
+# evalseeds: the same run's seeds evaluated in one rollout against one after another
+#   (``benchmarks/eval_seeds.py``): what each of the paper's 10 periodic evaluations costs.
 # Each stage's log and record land in OUTDIR/cell/ at once; the dataset and runs stay on the
 # machine ($DATA_DIR, $RUNS_DIR, default ./data/paper, ./runs/paper: a warm machine keeps them), so a later call continues
 # (a finished dataset is reported as such; a finished run is evaluated, not retrained).
@@ -73,7 +75,16 @@ for stage in $stages; do
       cp "$runs/$name"/summary.json "$work/summary_eval.json" 2>/dev/null
       cp "$runs/$name"/eval.json "$work/eval.json" 2>/dev/null
       ;;
-    *) echo "unknown stage $stage (collect, train, eval)"; exit 2 ;;
+    evalseeds)
+      # The periodic evaluation's two forms on the trained run: every seed in one rollout
+      # against the seeds one after another ($EVAL_SEEDS_STEPS steps per episode, default 200).
+      v="${variants%% *}"
+      python3 benchmarks/eval_seeds.py "$runs/${task}_${policy}_${cond}_${v}" \
+        --steps "${EVAL_SEEDS_STEPS:-200}" --out "$work/eval_seeds.json" 2>&1 | clean \
+        > "$work/eval_seeds.log"
+      tail -4 "$work/eval_seeds.log"
+      ;;
+    *) echo "unknown stage $stage (collect, train, eval, evalseeds)"; exit 2 ;;
   esac
 done
 ls "$work"

@@ -144,6 +144,8 @@ def summarize(cells: list[Path]) -> dict:
                 "episodes_per_seed": ev.get("episodes_per_seed"),
                 "success_rate_per_seed": ev.get("success_rate_per_seed"),
             }
+        if (cell / "eval_seeds.json").is_file():
+            res["eval_seeds"] = json.loads((cell / "eval_seeds.json").read_text())
     fast = [
         (v["projected_train_s"], k) for k, v in res["variants"].items() if "projected_train_s" in v
     ]
