@@ -22,6 +22,11 @@
 # (a finished dataset is reported as such; a finished run is evaluated, not retrained).
 # `python3 benchmarks/cell_paper_summary.py OUTDIR/cell` turns the records into one JSON.
 set -uo pipefail
+t0=$(date +%s)
+limit="${SECONDS_LIMIT:-540}"
+# Seconds left of the call's $SECONDS_LIMIT, keeping $1 for what follows (each command gets
+# its own timeout, so the records are still copied when one runs out of time).
+left() { echo $(( limit - ($(date +%s) - t0) - ${1:-0} )); }
 out="${1:?OUTDIR}"
 stages="${2:-collect train eval}"
 task="${TASK:-li}" policy="${POLICY:-act}" cond="${CONDITION:-s2a2}"
@@ -35,12 +40,13 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee
 echo "commit $S2A2_COMMIT task $task policy $policy condition $cond steps $steps" > "$work/setup.txt"
 data="${DATA_DIR:-data/paper}" runs="${RUNS_DIR:-runs/paper}"
 common=(--preset paper --task "$task" --data-dir "$data" --out-dir "$runs")
-clean() { grep -v -i "warp\|it/s\|s/it\|━"; }
+clean() { grep --line-buffered -v -i "warp\|it/s\|s/it\|━"; }
 for stage in $stages; do
   case "$stage" in
     collect)
       t=$SECONDS
-      python3 train.py --stage collect "${common[@]}" 2>&1 | clean > "$work/collect.log"
+      timeout "$(left 20)" python3 train.py --stage collect "${common[@]}" 2>&1 | clean \
+        > "$work/collect.log"
       echo "collect wall $(( SECONDS - t )) s" | tee -a "$work/collect.log"
       tail -5 "$work/collect.log"
       du -sb "$data" 2>/dev/null | tee "$work/dataset_bytes.txt"
@@ -56,8 +62,11 @@ for stage in $stages; do
         nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader \
           -lms 200 > "$work/util_$v.csv" 2>/dev/null &
         smi=$!
-        python3 train.py --stage train "${common[@]}" --policy "$policy" --condition "$cond" \
-          --steps "$steps" --checkpoint-every "$steps" --val-every 0 --log-every 100 \
+        # No periodic evaluation here (the paper preset's is every tenth of --steps; its cost
+        # is the evalseeds stage's): the steps alone.
+        timeout "$(left 20)" python3 train.py --stage train "${common[@]}" --policy "$policy" \
+          --condition "$cond" --steps "$steps" --checkpoint-every "$steps" --val-every 0 \
+          --eval-every 0 --log-every 100 \
           --sampler "$s" "${extra[@]}" --run-name "$name" --resume 2>&1 | clean \
           > "$work/train_$v.log"
         kill "$smi" 2>/dev/null
@@ -69,7 +78,8 @@ for stage in $stages; do
     eval)
       v="${variants%% *}"
       name="${task}_${policy}_${cond}_${v}"
-      python3 train.py --stage eval "${common[@]}" --policy "$policy" --condition "$cond" \
+      timeout "$(left 10)" python3 train.py --stage eval "${common[@]}" --policy "$policy" \
+        --condition "$cond" \
         --steps "$steps" --run-name "$name" 2>&1 | clean > "$work/eval.log"
       tail -6 "$work/eval.log"
       cp "$runs/$name"/summary.json "$work/summary_eval.json" 2>/dev/null
@@ -79,7 +89,7 @@ for stage in $stages; do
       # The periodic evaluation's two forms on the trained run: every seed in one rollout
       # against the seeds one after another ($EVAL_SEEDS_STEPS steps per episode, default 200).
       v="${variants%% *}"
-      python3 benchmarks/eval_seeds.py "$runs/${task}_${policy}_${cond}_${v}" \
+      timeout "$(left 10)" python3 benchmarks/eval_seeds.py "$runs/${task}_${policy}_${cond}_${v}" \
         --steps "${EVAL_SEEDS_STEPS:-200}" --out "$work/eval_seeds.json" 2>&1 | clean \
         > "$work/eval_seeds.log"
       tail -4 "$work/eval_seeds.log"

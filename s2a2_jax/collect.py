@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -153,7 +154,8 @@ def collect(
         ),
     )
     bar = _Bar(progress, f"collect {task}", n_episodes, len(meta["episodes"]))
-    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="s2a2-write")
+    pool = ThreadPoolExecutor(max_workers=writer_threads(), thread_name_prefix="s2a2-write")
+    timing = {"play_s": 0.0, "write_wait_s": 0.0, "stats_s": 0.0, "episodes_written": 0}
     try:
         while len(meta["episodes"]) < n_episodes:
             if meta["n_attempts"] >= max_attempts:
@@ -166,22 +168,25 @@ def collect(
             n_play = batch if collector.batched else min(batch, needed, max_attempts - first)
             idx = jnp.arange(first, first + n_play)
             keys = jax.vmap(lambda i: episode_reset_key(key, i))(idx)
+            # The first ``needed`` successes in attempt order are kept (a batch can hold more):
+            # a success is written once it is sure to be among them, dropped once it is sure
+            # not to be, and held until then (``_Keep``).
+            keep = _Keep(n_play, needed)
             written: dict[int, tuple[Any, dict]] = {}
+            t = time.perf_counter()
             for j, ep in collector.play(keys, episode_steps, noise.joint_rad):
+                timing["play_s"] += time.perf_counter() - t
                 if not ep["success"]:
                     meta["n_failed"] += 1
-                    continue
-                index = first + j
-                written[index] = (pool.submit(_write, root, index, ep["steps"]), ep)
-                if len(written) <= needed:
+                for jj, ep_kept in keep.finished(j, ep):
+                    index = first + jj
+                    written[index] = (pool.submit(_write, root, index, ep_kept["steps"]), ep_kept)
                     bar.advance()
-            # Keep the first ``needed`` successes in attempt order (a batch can hold more).
-            for n_kept, index in enumerate(sorted(written)):
+                t = time.perf_counter()
+            t = time.perf_counter()
+            for index in sorted(written):
                 future, ep = written[index]
                 path, files = future.result()
-                if n_kept >= needed:
-                    shutil.rmtree(path)
-                    continue
                 meta["episodes"].append(
                     episode_record(
                         index,
@@ -196,6 +201,8 @@ def collect(
                 # Where the looped sound started: with the source track, what re-featurization
                 # (s2a2_jax.featurize) needs to render this episode's audio again.
                 meta["episodes"][-1]["sound_offset"] = ep["sound_offset"]
+            timing["write_wait_s"] += time.perf_counter() - t
+            timing["episodes_written"] += len(written)
             meta["n_attempts"] = first + n_play
             atomic_json(root / META_FILE, meta)
     finally:
@@ -203,11 +210,53 @@ def collect(
         bar.close()
     # Statistics first (atomic rename), then the record naming them, written last: a run
     # killed in between leaves ``complete`` false and is finished by the next one.
+    t = time.perf_counter()
     save_stats(root, compute_stats(root, meta["episodes"]))
+    timing["stats_s"] = time.perf_counter() - t
     meta["stats_digest"] = stats_digest(root, meta["episodes"])
     meta["complete"] = True
+    # Where this run's time went (simulating and fetching the episodes, waiting for the
+    # writer threads after each batch, the statistics), for the record.
+    meta["last_collect_timing"] = {k: round(v, 3) for k, v in timing.items()}
     atomic_json(root / META_FILE, meta)
     return root
+
+
+def writer_threads() -> int:
+    """Threads compressing and writing episodes while the next ones play: all cores but two
+    (the simulation's host thread and the system), at least 2, at most 8."""
+    return max(2, min(8, (os.cpu_count() or 2) - 2))
+
+
+class _Keep:
+    """Which finished episodes of a batch of ``n`` attempts are among its first ``needed``
+    successes in attempt order, decided as early as it can be.
+
+    ``finished(j, episode)`` takes attempt ``j``'s outcome (any order) and returns the
+    ``(j, episode)`` successes that are now sure to be kept, in attempt order: a success is
+    kept once the successes before it plus the attempts before it still running are fewer
+    than ``needed``, and dropped (never written) once ``needed`` successes precede it.
+    """
+
+    def __init__(self, n: int, needed: int):
+        self.needed = needed
+        self.outcome: list[bool | None] = [None] * n  # None: still running
+        self.held: dict[int, dict] = {}
+
+    def finished(self, j: int, episode: dict) -> list[tuple[int, dict]]:
+        self.outcome[j] = bool(episode["success"])
+        if episode["success"]:
+            self.held[j] = episode
+        out = []
+        for i in sorted(self.held):
+            before = self.outcome[:i]
+            succ = sum(1 for o in before if o)
+            running = sum(1 for o in before if o is None)
+            if succ >= self.needed:
+                del self.held[i]
+            elif succ + running < self.needed:
+                out.append((i, self.held.pop(i)))
+        return out
 
 
 def expert_record() -> dict:

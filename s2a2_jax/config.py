@@ -308,7 +308,7 @@ class RunConfig:
     """Where training batches are gathered: host (threads decompress the sampled frames and send
     float32 batches), device (the dataset loaded once into the accelerator's memory, still
     quantized, and each batch gathered there: the same batches), or auto (device on a GPU when
-    the dataset takes at most a quarter of its memory, else host; host on a CPU)."""
+    the dataset takes at most half of its memory, else host; host on a CPU)."""
     video_episodes: Annotated[int | None, _flag("video_episodes", "INT")] = None
     """Evaluation episodes written to the run's video (0 to skip)."""
     export_dir: str = ""

@@ -29,8 +29,10 @@ from s2a2_jax.data.schema import RANGE_OF, DatasetError, has_channels
 if TYPE_CHECKING:
     from s2a2_jax.data.format import Dataset
 
-#: Share of the device's memory the dataset may take when ``--sampler auto`` chooses.
-AUTO_MEMORY_SHARE = 0.25
+#: Share of the device's memory the dataset may take when ``--sampler auto`` chooses. The
+#: paper's L&I dataset (200 demonstrations at 224 px) takes 24.9 GB of its training split
+#: (measured on an H200); ACT's paper-preset step at batch 8 x 3 seeds needs a few GB beside it.
+AUTO_MEMORY_SHARE = 0.5
 
 
 def fields_of(obs_keys: Sequence[str]) -> tuple[str, ...]:

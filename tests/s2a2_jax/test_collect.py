@@ -249,3 +249,29 @@ def test_extending_refuses_another_experts_episodes(collected, tmp_path):
     n = len(meta["episodes"])
     with pytest.raises(DatasetError, match=rf"imported .*--episodes at most {n}"):
         collect.collect("localization", len(meta["episodes"]) + 1, 7, other, **kw)
+
+
+def test_keep_writes_exactly_the_first_successes_and_decides_early():
+    """Whatever order a batch's episodes end in, the kept ones are its first ``needed``
+    successes in attempt order (the rule a resumed collection relies on), none is written twice
+    or dropped after being written, and in a batch without failures an early attempt is written
+    as soon as it ends (before the batch is done)."""
+    from s2a2_jax.collect import _Keep
+
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        n = int(rng.integers(1, 12))
+        needed = int(rng.integers(1, n + 2))
+        success = rng.random(n) < rng.choice([0.3, 0.8, 1.0])
+        order = rng.permutation(n)
+        keep = _Keep(n, needed)
+        kept = []
+        for j in order:
+            kept += [i for i, ep in keep.finished(int(j), {"success": bool(success[j]), "j": j})]
+        want = [i for i in range(n) if success[i]][:needed]
+        assert sorted(kept) == want and len(set(kept)) == len(kept), (trial, order, success)
+    keep = _Keep(4, 2)
+    assert keep.finished(0, {"success": True}) == [(0, {"success": True})]
+    assert keep.finished(3, {"success": True}) == []  # held: attempts 1 and 2 still run
+    assert keep.finished(1, {"success": True}) == [(1, {"success": True})]
+    assert keep.finished(2, {"success": True}) == [] and not keep.held  # 3 dropped unwritten

@@ -140,8 +140,8 @@ def test_device_sampler_gives_the_host_samplers_batches(make_dataset):
             return {"bytes_limit": self.limit}
 
     need = dataset_bytes(ds, keys)
-    assert choose_sampler("auto", ds, keys, Gpu(4 * need)) == "device"
-    assert choose_sampler("auto", ds, keys, Gpu(4 * need - 4)) == "host"
+    assert choose_sampler("auto", ds, keys, Gpu(2 * need)) == "device"
+    assert choose_sampler("auto", ds, keys, Gpu(2 * need - 2)) == "host"
     assert choose_sampler("host", ds, keys) == "host"
     with pytest.raises(ValueError, match="auto, host, device.*'gpu'"):
         choose_sampler("gpu", ds, keys)
