@@ -357,6 +357,8 @@ def stage_train(cfg: RunConfig):
 
     where = device_sampler.choose_sampler(cfg.sampler, split.train, pcfg.obs_keys)
     t_load = time.perf_counter()
+    # The host sampler decompresses on all cores but two (the training loop, the system).
+    extra = {} if where == "device" else {"workers": max(2, min(8, (os.cpu_count() or 2) - 2))}
     sampler = (device_sampler.DeviceSampler if where == "device" else data.Sampler)(
         split.train,
         pcfg.obs_keys,
@@ -367,6 +369,7 @@ def stage_train(cfg: RunConfig):
         exec_start=pcfg.exec_start,
         # Seeds of a multi-seed run are independent runs: each draws its own batches.
         seeds=seeds if len(seeds) > 1 else None,
+        **extra,
     )
     if where == "device":
         workspace.console().print(
