@@ -466,7 +466,8 @@ def evaluate_seeds(
         pipeline, cfg, key, n_episodes, n_steps: as for :func:`evaluate`.
         model_states: ``(graphdef, params, rest)`` whose ``params`` and ``rest`` carry a leading
             seed axis (a multi-seed :class:`~s2a2_jax.train.step.TrainState`'s).
-        compiled: a ``jax.jit(seed_rollout(make_rollout(...)), static_argnums=0)`` to reuse.
+        compiled: a ``jax.jit(seed_rollout(make_rollout(...)), static_argnums=0)`` to reuse
+            (the vmapped form; the other compiles one rollout for all its seeds).
         vmapped: run the seeds as one rollout (None: everywhere but on the CPU, where
             :func:`evaluate` runs one episode per call and the seeds run one after another).
         on_episodes: as for :func:`evaluate`, counting the episodes of all seeds.
@@ -484,6 +485,7 @@ def evaluate_seeds(
     if vmapped is None:
         vmapped = jax.default_backend() != "cpu"
     if not vmapped:
+        single = compile_rollout(pipeline, make_rollout(pipeline, cfg, n_steps))
         results = []
         for s in range(n_seeds):
             one = jax.tree.map(lambda x, s=s: x[s], (params, rest))
@@ -496,6 +498,7 @@ def evaluate_seeds(
                     key,
                     n_episodes=n_episodes,
                     n_steps=n_steps,
+                    compiled=single,
                     on_episodes=None
                     if on_episodes is None
                     else lambda d, _t, done=done: on_episodes(done + d, n_seeds * n_episodes),

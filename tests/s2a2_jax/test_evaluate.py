@@ -207,9 +207,12 @@ def test_seeds_in_one_rollout_equal_each_seed_alone():
     )
     key, n, t = jax.random.key(4), 5, 40
     together = ev.evaluate_seeds(pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=True)
-    assert len(together) == 3
+    apart = ev.evaluate_seeds(pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=False)
+    assert len(together) == len(apart) == 3
+    one = ev.compile_rollout(pipe, ev.make_rollout(pipe, cfg, t))  # compiled once for all
     for s, res in enumerate(together):
-        alone = ev.evaluate(pipe, cfg, splits[s], key, n_episodes=n, n_steps=t)
+        alone = ev.evaluate(pipe, cfg, splits[s], key, n_episodes=n, n_steps=t, compiled=one)
+        np.testing.assert_array_equal(apart[s].steps_to_done, alone.steps_to_done)
         np.testing.assert_array_equal(res.success, alone.success)
         np.testing.assert_array_equal(res.steps_to_done, alone.steps_to_done)
         for a, b in zip(res.records, alone.records, strict=True):
