@@ -534,8 +534,14 @@ class _Collector:
         chunks: list[dict] = []
         pending = set(range(n))
         t = 0
+        out = self._segment(carry)
         while pending:
-            carry, rec, fin = self._segment(carry)
+            carry, rec, fin = out
+            if not single:
+                # The next segment is dispatched before this one's records are fetched, so the
+                # device simulates while the host copies and assembles (one extra segment is
+                # simulated and dropped when the batch ends).
+                out = self._segment(carry)
             rec, fin = jax.device_get((rec, fin))
             if single:
                 rec, fin = jax.tree.map(lambda x: np.asarray(x)[None], (rec, fin))
@@ -545,6 +551,8 @@ class _Collector:
                 if fin[0][j] or t >= episode_steps:
                     pending.discard(j)
                     yield j, self._episode(chunks, fin, j, episode_steps)
+            if single and pending:
+                out = self._segment(carry)
 
     @staticmethod
     def _episode(chunks, fin, j, episode_steps):
