@@ -215,9 +215,11 @@ def collect(
     timing["stats_s"] = time.perf_counter() - t
     meta["stats_digest"] = stats_digest(root, meta["episodes"])
     meta["complete"] = True
-    # Where this run's time went (simulating and fetching the episodes, waiting for the
-    # writer threads after each batch, the statistics), for the record.
-    meta["last_collect_timing"] = {k: round(v, 3) for k, v in timing.items()}
+    # Where the last run that collected anything spent its time (simulating and fetching the
+    # episodes, waiting for the writer threads after each batch, the statistics), for the
+    # record; a run over a complete dataset changes nothing.
+    if timing["episodes_written"]:
+        meta["last_collect_timing"] = {k: round(v, 3) for k, v in timing.items()}
     atomic_json(root / META_FILE, meta)
     return root
 
