@@ -30,6 +30,10 @@ PAPER_STEPS = {"localization": 100_000, "identification": 100_000, "li": 200_000
 #: The issue's goals: collection on one GPU, and training plus evaluation.
 GOAL_COLLECT_S = 5 * 60
 GOAL_TRAIN_EVAL_S = 60 * 60
+#: The paper preset's evaluations during training (every tenth of the steps) and its episodes'
+#: step limit (``s2a2_jax.config``).
+PERIODIC_EVALS = 10
+EPISODE_STEPS = 700
 
 
 def _records(path: Path, kind: str = "train") -> list[dict]:
@@ -98,6 +102,41 @@ def _variant(cell: Path, name: str, task: str) -> dict:
     return out
 
 
+def _eval(cell: Path) -> dict:
+    """The eval stage: its wall time from train.py's record when the stage finished (the record
+    is written after the video), else the rollouts' own time from ``eval.json``."""
+    s = (
+        json.loads((cell / "summary_eval.json").read_text())
+        if (cell / "summary_eval.json").is_file()
+        else {}
+    )
+    ev = (
+        json.loads((cell / "eval.json").read_text())
+        if (cell / "eval.json").is_file()
+        else s.get("eval", {})
+    )
+    return {
+        "wall_s": s.get("stage_seconds", {}).get("eval"),
+        "compile_seconds": (s.get("compilation_per_stage", {}).get("eval") or {}).get(
+            "compile_seconds"
+        ),
+        "rollouts_s": ev.get("eval_seconds"),
+        "episodes_per_seed": ev.get("episodes_per_seed"),
+        "steps_per_episode": ev.get("steps_per_episode"),
+        "success_rate_per_seed": ev.get("success_rate_per_seed"),
+    }
+
+
+def _periodic_eval_s(seeds: dict | None) -> float | None:
+    """The paper preset's periodic evaluations (every tenth of the steps: :data:`PERIODIC_EVALS`
+    of them, every seed's episodes of up to :data:`EPISODE_STEPS` steps), from the warm time of
+    the faster form measured by ``benchmarks/eval_seeds.py`` scaled to full-length episodes."""
+    if not seeds or not seeds.get("steps_per_episode"):
+        return None
+    warm = min(seeds["together_warm_s"], seeds["per_seed_warm_s"])
+    return PERIODIC_EVALS * warm * EPISODE_STEPS / seeds["steps_per_episode"]
+
+
 def summarize(cells: list[Path]) -> dict:
     res: dict = {"benchmark": "cell_paper", "cells": [str(c) for c in cells], "variants": {}}
     for cell in cells:
@@ -134,16 +173,8 @@ def summarize(cells: list[Path]) -> dict:
         for f in sorted(cell.glob("metrics_*.jsonl")):
             name = f.stem[len("metrics_") :]
             res["variants"][name] = _variant(cell, name, task)
-        if (cell / "summary_eval.json").is_file():
-            s = json.loads((cell / "summary_eval.json").read_text())
-            ev = s.get("eval", {})
-            res["eval"] = {
-                "wall_s": s.get("stage_seconds", {}).get("eval"),
-                "compile_seconds": s.get("compilation", {}).get("compile_seconds"),
-                "rollouts_s": ev.get("eval_seconds"),
-                "episodes_per_seed": ev.get("episodes_per_seed"),
-                "success_rate_per_seed": ev.get("success_rate_per_seed"),
-            }
+        if (cell / "summary_eval.json").is_file() or (cell / "eval.json").is_file():
+            res["eval"] = _eval(cell)
         if (cell / "eval_seeds.json").is_file():
             res["eval_seeds"] = json.loads((cell / "eval_seeds.json").read_text())
     fast = [
@@ -155,10 +186,17 @@ def summarize(cells: list[Path]) -> dict:
         if "collect" in res and "wall_s" in res["collect"]:
             proj["collect_s"] = res["collect"]["wall_s"]
             proj["collect_goal_s"] = GOAL_COLLECT_S
-        if "eval" in res and res["eval"]["wall_s"] is not None:
-            proj["eval_s"] = res["eval"]["wall_s"]
-            proj["train_eval_s"] = train_s + res["eval"]["wall_s"]
+        final = (res.get("eval") or {}).get("wall_s") or (res.get("eval") or {}).get("rollouts_s")
+        periodic = _periodic_eval_s(res.get("eval_seeds"))
+        if final is not None:
+            proj["final_eval_s"] = final
+        if periodic is not None:
+            proj["periodic_evals"] = PERIODIC_EVALS
+            proj["periodic_eval_s"] = periodic
+        if final is not None and periodic is not None:
+            proj["train_eval_s"] = train_s + periodic + final
             proj["train_eval_goal_s"] = GOAL_TRAIN_EVAL_S
+            proj["train_eval_over_goal"] = proj["train_eval_s"] / GOAL_TRAIN_EVAL_S
         res["projected_cell"] = proj
     return res
 

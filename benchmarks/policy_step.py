@@ -157,7 +157,10 @@ def _train_program(cfg, batch_size, flat_optimizer=False, n_seeds=1, abstract=Fa
         return jstep, (params, opt_state, rest), batch, key, None
     seeds = jax.random.split(jax.random.key(0), n_seeds)
     p_abs, r_abs, o_abs = jax.eval_shape(jax.vmap(init_one), seeds)
-    batch = jax.tree.map(lambda x: jnp.stack([x] * n_seeds), batch)
+    if abstract:
+        batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct((n_seeds, *x.shape), x.dtype), batch)
+    else:
+        batch = jax.tree.map(lambda x: jnp.stack([x] * n_seeds), batch)
     key = jax.random.split(jax.random.key(2), n_seeds)
     jstep = jax.jit(jax.vmap(step), donate_argnums=(0, 1, 2))
     init = lambda: jax.jit(jax.vmap(init_one))(seeds)
