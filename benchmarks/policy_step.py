@@ -38,6 +38,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import os
 import statistics
@@ -126,11 +127,15 @@ def device_memory_limit() -> int | None:
     return stats.get("bytes_limit")
 
 
-def _train_program(cfg, batch_size, flat_optimizer=False, n_seeds=1, abstract=False):
+def _train_program(
+    cfg, batch_size, flat_optimizer=False, n_seeds=1, abstract=False, seed_batching="vmap"
+):
     """The jitted training step and its arguments: ``(jstep, args, batch, key, init)``.
 
     ``args`` are arrays for one seed, unless ``abstract``; for ``n_seeds`` > 1 or with
     ``abstract`` they are shapes only (``jax.ShapeDtypeStruct``) and ``init()`` builds them.
+    ``seed_batching`` (``n_seeds`` > 1): ``vmap`` the step over the seeds, or ``map`` them one
+    after another in the program (``lax.map``), as the trainer's option of that name does.
     """
     opt = make_optimizer(cfg, flat_optimizer)
     grad_fn = jax.value_and_grad(base.loss_fn, argnums=1, has_aux=True)
@@ -162,18 +167,26 @@ def _train_program(cfg, batch_size, flat_optimizer=False, n_seeds=1, abstract=Fa
     else:
         batch = jax.tree.map(lambda x: jnp.stack([x] * n_seeds), batch)
     key = jax.random.split(jax.random.key(2), n_seeds)
-    jstep = jax.jit(jax.vmap(step), donate_argnums=(0, 1, 2))
+    if seed_batching == "map":
+        seeded = lambda *args: jax.lax.map(lambda a: step(*a), args)
+    else:
+        seeded = jax.vmap(step)
+    jstep = jax.jit(seeded, donate_argnums=(0, 1, 2))
     init = lambda: jax.jit(jax.vmap(init_one))(seeds)
     return jstep, (p_abs, o_abs, r_abs), batch, key, init
 
 
-def bench_train(cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False, n_seeds=1):
+def bench_train(
+    cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False, n_seeds=1, seed_batching="vmap"
+):
     """Times one training step; ``n_seeds`` > 1: the step of that many seeds vmapped over a
     leading seed axis, as the trainer runs them. Returns ``(times, flops, n_params, memory,
     count)`` (``count``: :func:`benchmarks._flops.matmul_flops` of the step); ``times`` is None
     when the program's memory exceeds the device's (then only compiled, from abstract shapes:
     nothing is allocated)."""
-    jstep, args, batch, key, init = _train_program(cfg, batch_size, flat_optimizer, n_seeds)
+    jstep, args, batch, key, init = _train_program(
+        cfg, batch_size, flat_optimizer, n_seeds, seed_batching=seed_batching
+    )
     count = _count(jstep, *args, batch, key)
     t0 = time.perf_counter()
     compiled = jstep.lower(*args, batch, key).compile()
@@ -301,6 +314,13 @@ def main(argv=None):
         "paper's 3); a program larger than the device's memory is compiled, not run",
     )
     p.add_argument(
+        "--seed-batching",
+        default="vmap",
+        help="with --n-seeds > 1, comma list of how the seeds are batched, each a row: vmap "
+        "(one vectorized program: a convolution with a kernel per seed becomes a grouped one) "
+        "or map (the seeds one after another, plain convolutions)",
+    )
+    p.add_argument(
         "--count-only",
         action="store_true",
         help="only count each program's matmul FLOPs from its shapes (traced, not compiled or "
@@ -316,6 +336,12 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.n_seeds < 1:
         p.error(f"--n-seeds must be an integer >= 1, got {a.n_seeds}")
+    seed_batchings = [x for x in a.seed_batching.split(",") if x]
+    bad = [x for x in seed_batchings if x not in ("vmap", "map")]
+    if bad or not seed_batchings:
+        p.error(f"--seed-batching takes vmap and/or map, got {a.seed_batching!r}")
+    if a.n_seeds == 1:
+        seed_batchings = ["vmap"]
     gpu = jax.default_backend() == "gpu"
     preset = a.preset or ("paper" if gpu else "tiny")
     train_batches = parse_batches(a.batch or ("8,64" if gpu else "4"))
@@ -333,6 +359,7 @@ def main(argv=None):
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "flat_optimizer": a.flat_optimizer,
         "n_seeds": a.n_seeds,
+        "seed_batching": seed_batchings,
         "results": results,
     }
     if a.count_only:
@@ -388,15 +415,20 @@ def main(argv=None):
             for dtype in dtypes:
                 cfg = policies.config(name, preset, cond, dtype=dtype)
                 peak = peak_tflops(dtype)
-                for b in train_batches:
+                for b, sb in itertools.product(train_batches, seed_batchings):
                     key = dict(policy=name, condition=cond, dtype=dtype, batch=b)
-                    print(f"{name} {cond} {dtype} train batch {b}: compiling...", flush=True)
+                    what = "train"
+                    if a.n_seeds > 1:
+                        key["seed_batching"] = sb
+                        what = f"train/{sb}"
+                    print(f"{name} {cond} {dtype} {what} batch {b}: compiling...", flush=True)
                     try:
                         tdir = None
                         if a.trace_dir:
-                            tdir = os.path.join(a.trace_dir, f"{name}_{cond}_{dtype}_b{b}")
+                            tag = f"_{sb}" if a.n_seeds > 1 else ""
+                            tdir = os.path.join(a.trace_dir, f"{name}_{cond}_{dtype}_b{b}{tag}")
                         t, flops, n_params, mem, count = bench_train(
-                            cfg, b, n_repeat, tdir, a.flat_optimizer, a.n_seeds
+                            cfg, b, n_repeat, tdir, a.flat_optimizer, a.n_seeds, sb
                         )
                     except Exception as e:  # e.g. out of memory: record it, go on
                         failed("train", f"{type(e).__name__}: {e}", **key)
@@ -429,7 +461,7 @@ def main(argv=None):
                             name,
                             cond,
                             dtype,
-                            "train",
+                            what,
                             b,
                             ms,
                             t["pipelined_s"] * 1e3,
@@ -440,11 +472,8 @@ def main(argv=None):
                             ratio or 0.0,
                         ],
                         dict(
-                            policy=name,
-                            condition=cond,
-                            dtype=dtype,
+                            **key,
                             kind="train",
-                            batch=b,
                             n_seeds=a.n_seeds,
                             n_params=n_params,
                             memory=mem,

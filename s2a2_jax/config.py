@@ -60,6 +60,9 @@ LR_SCHEDULES: tuple[str, ...] = get_args(LrSchedule)
 SamplerChoice = Literal["auto", "host", "device"]
 #: ``--sampler`` choices: where training batches are gathered.
 SAMPLERS: tuple[str, ...] = get_args(SamplerChoice)
+SeedBatchingChoice = Literal["vmap", "map"]
+#: ``--seed-batching`` choices (``s2a2_jax.train.step.SEED_BATCHING``).
+SEED_BATCHINGS: tuple[str, ...] = get_args(SeedBatchingChoice)
 
 #: The largest --image-size (px): the paper uses 224; 512 px already needs several GiB per
 #: stored episode and per batch, larger sizes exhaust memory after minutes of work.
@@ -72,7 +75,7 @@ AFTER_TRAIN: tuple[str, ...] = ("eval", "analyze", "export")
 #: the run's saved config.
 SAFE_AFTER_TRAIN = frozenset(
     "stage data_dir out_dir run_name resume overwrite eval_episodes eval_steps video_episodes "
-    "export_dir setup table sweep shard_params flat_optimizer sampler".split()
+    "export_dir setup table sweep shard_params flat_optimizer sampler seed_batching".split()
 )
 
 #: Paper (Appendix, simulation setup): demonstrations and training steps per task.
@@ -309,6 +312,13 @@ class RunConfig:
     float32 batches), device (the dataset loaded once into the accelerator's memory, still
     quantized, and each batch gathered there: the same batches), or auto (device on a GPU when
     the dataset takes at most half of its memory, else host; host on a CPU)."""
+    seed_batching: Annotated[SeedBatchingChoice, choice_arg("seed_batching", SEED_BATCHINGS)] = (
+        "vmap"
+    )
+    """How the seeds of a step are batched: vmap (one vectorized program; a convolution whose
+    kernel differs per seed becomes a grouped convolution) or map (the seeds one after another
+    in the same program, with plain convolutions). The same updates to float32 rounding; a run
+    resumes under either."""
     video_episodes: Annotated[int | None, _flag("video_episodes", "INT")] = None
     """Evaluation episodes written to the run's video (0 to skip)."""
     export_dir: str = ""

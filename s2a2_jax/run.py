@@ -415,6 +415,7 @@ def stage_train(cfg: RunConfig):
         batch_per_seed=len(seeds) > 1,
         shard_params=cfg.shard_params,
         flat_optimizer=cfg.flat_optimizer,
+        seed_batching=cfg.seed_batching,
     )
     workspace.console().print(
         f"[bold]train[/] {cfg.policy} ({cfg.policy_preset}) / {cfg.condition} on {cfg.task}: "

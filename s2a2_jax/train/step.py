@@ -27,6 +27,8 @@ import numpy as np
 import optax
 from flax import nnx, struct
 
+from s2a2_jax import vocab
+
 
 @struct.dataclass
 class TrainState:
@@ -302,7 +304,25 @@ def tree_all_finite(tree: Any) -> jax.Array:
     return jnp.all(jnp.stack(ok)) if ok else jnp.asarray(True)
 
 
-def make_multi_seed_step(one: Callable, *, n_seeds: int, per_seed_batch: bool) -> Callable:
+#: How the seeds of one training step are batched: ``vmap`` (one vectorized program: a
+#: convolution whose kernel differs per seed becomes one grouped convolution of S groups) or
+#: ``map`` (``lax.map``: the seeds one after another inside the same program, each with plain
+#: convolutions; the same results to float32 rounding).
+SEED_BATCHING: tuple[str, ...] = ("vmap", "map")
+
+
+def check_seed_batching(seed_batching: str) -> str:
+    """``seed_batching`` when it is one of :data:`SEED_BATCHING`.
+
+    Raises:
+        ValueError: naming the value and the choices.
+    """
+    return vocab.check_choice("seed_batching", seed_batching, SEED_BATCHING)
+
+
+def make_multi_seed_step(
+    one: Callable, *, n_seeds: int, per_seed_batch: bool, seed_batching: str = "vmap"
+) -> Callable:
     """The step of ``n_seeds`` seeds at once, ``(state, opt_state, batch, train_keys) ->
     (state, opt_state, metrics)``, every argument and result with a leading seed axis ``(S,)``
     (``batch`` only when ``per_seed_batch``; otherwise all seeds share it).
@@ -315,7 +335,17 @@ def make_multi_seed_step(one: Callable, *, n_seeds: int, per_seed_batch: bool) -
         one: the plain one-seed step of :func:`make_train_step` (``jit=False``).
         n_seeds: S.
         per_seed_batch: batches are ``(S, B, ...)`` instead of ``(B, ...)``.
+        seed_batching: ``vmap`` or ``map`` (:data:`SEED_BATCHING`). Under ``vmap`` each
+            convolution of a policy with its own kernel per seed is batched by XLA as a
+            grouped convolution (``feature_group_count = S``, and its weight gradient a
+            ``batch_group_count`` one), which some GPU libraries run far slower than S plain
+            ones; ``map`` steps the seeds one after another with plain convolutions, at the
+            cost of the parallelism across seeds of the matmuls and elementwise work.
+
+    Raises:
+        ValueError: an unknown ``seed_batching``.
     """
+    check_seed_batching(seed_batching)
     batch_axis = 0 if per_seed_batch else None
 
     def multi(state, opt_state, batch, train_keys):
@@ -325,6 +355,10 @@ def make_multi_seed_step(one: Callable, *, n_seeds: int, per_seed_batch: bool) -
             b = squeeze(batch) if per_seed_batch else batch
             out = one(squeeze(state), squeeze(opt_state), b, keys[0])
             return jax.tree.map(lambda x: x[None], out)
+        if seed_batching == "map":
+            if per_seed_batch:
+                return jax.lax.map(lambda a: one(*a), (state, opt_state, batch, keys))
+            return jax.lax.map(lambda a: one(a[0], a[1], batch, a[2]), (state, opt_state, keys))
         return jax.vmap(one, in_axes=(0, 0, batch_axis, 0))(state, opt_state, batch, keys)
 
     return multi

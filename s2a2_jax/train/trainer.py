@@ -60,6 +60,7 @@ from s2a2_jax.train.optim import lr_schedule, make_optimizer, masked_optimizer, 
 from s2a2_jax.train.step import (
     TrainState,
     abstract_seed_state,
+    check_seed_batching,
     make_multi_seed_step,
     make_train_step,
     phase_bounds,
@@ -105,6 +106,9 @@ class Trainer(FitLoop):
             few per parameter array (ACT's paper-preset step at batch 64 on an H200: 52.6 ->
             47.1 ms, pipelined 54.3 -> 43.7 ms). Its optimizer state is that vector, so a run
             resumes only with the setting it was saved with (stored in the checkpoint).
+        seed_batching: how the seeds of a step are batched, ``vmap`` or ``map``
+            (``step.SEED_BATCHING``; see ``step.make_multi_seed_step``): the same updates to
+            float32 rounding, so a run resumes under either.
         lr_scale: multiplier on the preset's learning rates.
         grad_clip_norm: override of the preset's clip (``-1``: the preset's; None: off).
         phases: override of the config's phases (see ``step.phases_of``).
@@ -138,6 +142,7 @@ class Trainer(FitLoop):
         devices: Sequence[jax.Device] | None = None,
         shard_params: bool = False,
         flat_optimizer: bool = False,
+        seed_batching: str = "vmap",
         lr_scale: float = 1.0,
         grad_clip_norm: float | None = -1.0,
         phases: Sequence[Any] | None = None,
@@ -175,6 +180,7 @@ class Trainer(FitLoop):
         self.mesh = make_mesh(devices)
         self.shard_params = bool(shard_params)
         self.flat_optimizer = bool(flat_optimizer)
+        self.seed_batching = check_seed_batching(seed_batching)
         self.lr_scale = lr_scale
         self.grad_clip_norm = grad_clip_norm
         self.progress = progress
@@ -234,6 +240,7 @@ class Trainer(FitLoop):
             self.batch_per_seed,
             self.shard_params,
             self.flat_optimizer,
+            self.seed_batching,
             self.lr_scale,
             self.grad_clip_norm,
             self.phases,
@@ -328,7 +335,10 @@ class Trainer(FitLoop):
                 jit=False,
             )
             multi = make_multi_seed_step(
-                one, n_seeds=self.n_seeds, per_seed_batch=self.batch_per_seed
+                one,
+                n_seeds=self.n_seeds,
+                per_seed_batch=self.batch_per_seed,
+                seed_batching=self.seed_batching,
             )
             state_sh = self._sharding_of(self._abstract_state())
             opt_sh = self._sharding_of(self._abstract_opt(phase_index, num_steps))

@@ -3,7 +3,10 @@ statistics and leaves frozen buffers alone."""
 
 from __future__ import annotations
 
+import re
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
@@ -111,3 +114,66 @@ def test_train_step_takes_its_loss_on_the_noisy_batch():
     assert step_loss(cfg) == pytest.approx(loss_on(cfg, batch), rel=1e-5)
     assert step_loss(noisy_cfg) == pytest.approx(loss_on(noisy_cfg, noisy), rel=1e-5)
     assert abs(step_loss(noisy_cfg) - step_loss(cfg)) > 1e-4
+
+
+def _conv_seed_step(state, opt_state, batch, key):
+    """A one-seed step of two convolutions with their own kernels: SGD on a squared error (the
+    second layer's input differs per seed even when the batch is shared)."""
+
+    def conv(x, w):
+        return jax.lax.conv_general_dilated(
+            x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+
+    def loss(p):
+        y = conv(jnp.tanh(conv(batch["x"], p["w1"])), p["w2"])
+        return jnp.mean((y - jax.random.normal(key, y.shape)) ** 2)
+
+    value, g = jax.value_and_grad(loss)(state.params)
+    params = jax.tree.map(lambda p, d: p - 0.1 * d, state.params, g)
+    return state.replace(params=params, step=state.step + 1), opt_state, {"loss": value}
+
+
+@pytest.mark.parametrize("per_seed_batch", [True, False])
+def test_seed_batching_map_steps_each_seed_with_plain_convolutions(per_seed_batch):
+    """Under vmap the seeds' convolutions (kernels differing per seed) are one grouped
+    convolution; the map form has none and gives the same seeds' updates and losses."""
+    n = 3
+    ks = jax.random.split(jax.random.key(0), 4)
+    state = step_lib.TrainState(
+        {
+            "w1": jax.random.normal(ks[0], (n, 3, 3, 2, 4)),
+            "w2": jax.random.normal(ks[3], (n, 3, 3, 4, 4)),
+        },
+        {},
+        jnp.zeros((n,), jnp.int32),
+        jnp.full((n,), -1, jnp.int32),
+    )
+    shape = (n, 2, 6, 6, 2) if per_seed_batch else (2, 6, 6, 2)
+    batch = {"x": jax.random.normal(ks[1], shape)}
+    keys = jax.random.split(ks[2], n)
+    out, text = {}, {}
+    for form in step_lib.SEED_BATCHING:
+        fn = jax.jit(
+            step_lib.make_multi_seed_step(
+                _conv_seed_step, n_seeds=n, per_seed_batch=per_seed_batch, seed_batching=form
+            )
+        )
+        text[form] = fn.lower(state, {}, batch, keys).as_text()
+        out[form] = jax.tree.map(np.asarray, fn(state, {}, batch, keys))
+    groups = {
+        f: [int(g) for g in re.findall(r"feature_group_count = (\d+)", t)] for f, t in text.items()
+    }
+    assert groups["vmap"] and max(groups["vmap"]) == n
+    assert groups["map"] and max(groups["map"]) == 1
+    (s_v, _, m_v), (s_m, _, m_m) = out["vmap"], out["map"]
+    for name in ("w1", "w2"):
+        np.testing.assert_allclose(s_m.params[name], s_v.params[name], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m_m["loss"], m_v["loss"], rtol=1e-5)
+    np.testing.assert_array_equal(s_m.step, np.ones(n))
+    # the seeds differ (distinct kernels and keys): a map that reused one seed would fail here
+    assert not np.allclose(m_m["loss"][0], m_m["loss"][1])
+    with pytest.raises(ValueError, match=r"unknown seed_batching 'loop'; valid: vmap, map"):
+        step_lib.make_multi_seed_step(
+            _conv_seed_step, n_seeds=n, per_seed_batch=True, seed_batching="loop"
+        )
