@@ -2,10 +2,13 @@
 another (the reference, in the same process).
 
 Loads a trained run (its latest checkpoint and saved config), then evaluates all its seeds on
-the same episodes twice: with ``evaluate.evaluate`` per seed (one compiled rollout of
+the same episodes three times: with ``evaluate.evaluate`` per seed (one compiled rollout of
 ``--episodes`` environments, called once per seed) and with ``evaluate.evaluate_seeds`` (one
-compiled rollout of ``n_seeds x --episodes`` environments). Reports the compile time and the
-warm wall time of each, their ratio, and each seed's success rate both ways (they must agree).
+compiled rollout of ``n_seeds x --episodes`` environments) in both of its forms: the seeds'
+policies vmapped (``together``) and one after another on the one batch of environments
+(``together_map``, ``--seed-batching map``: plain convolutions instead of grouped ones).
+Reports the compile time and the warm wall time of each, their ratios, and each seed's success
+rate every way (they must agree).
 
 Usage::
 
@@ -91,26 +94,37 @@ def main() -> None:
     write()
     print(f"seeds one after another: {res['per_seed_warm_s']:.1f} s warm", flush=True)
 
-    together_fn = jax.jit(ev.seed_rollout(ev.make_rollout(pipeline, pcfg, t)), static_argnums=0)
+    for form, name in (("vmap", "together"), ("map", "together_map")):
+        fn = ev.compile_seed_rollout(pipeline, pcfg, t, n_seeds, form)
 
-    def together():
-        return ev.evaluate_seeds(
-            pipeline, pcfg, (graphdef, *stacked), key, n, t, compiled=together_fn, vmapped=True
+        def together(fn=fn, form=form):
+            return ev.evaluate_seeds(
+                pipeline,
+                pcfg,
+                (graphdef, *stacked),
+                key,
+                n,
+                t,
+                compiled=fn,
+                vmapped=True,
+                seed_batching=form,
+            )
+
+        t0 = time.perf_counter()
+        together()
+        res[f"{name}_first_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        joint = together()
+        res[f"{name}_warm_s"] = warm = time.perf_counter() - t0
+        res[f"{name}_success"] = [r.success_rate for r in joint]
+        res[f"{name}_speedup"] = res["per_seed_warm_s"] / warm
+        res[f"{name}_same_outcomes"] = all(
+            (a.success == b.success).all() and (a.steps_to_done == b.steps_to_done).all()
+            for a, b in zip(alone, joint, strict=True)
         )
-
-    t0 = time.perf_counter()
-    together()
-    res["together_first_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    joint = together()
-    res["together_warm_s"] = time.perf_counter() - t0
-    res["together_success"] = [r.success_rate for r in joint]
-    res["speedup"] = res["per_seed_warm_s"] / res["together_warm_s"]
-    res["same_outcomes"] = all(
-        (a.success == b.success).all() and (a.steps_to_done == b.steps_to_done).all()
-        for a, b in zip(alone, joint, strict=True)
-    )
-    res["env_steps_per_s_together"] = n_seeds * n * t / res["together_warm_s"]
+        res[f"env_steps_per_s_{name}"] = n_seeds * n * t / warm
+        write()
+        print(f"{name}: {warm:.1f} s warm", flush=True)
     res["env_steps_per_s_per_seed"] = n_seeds * n * t / res["per_seed_warm_s"]
     write()
     print(json.dumps({k: v for k, v in res.items() if k != "device"}, indent=2))

@@ -60,9 +60,6 @@ LR_SCHEDULES: tuple[str, ...] = get_args(LrSchedule)
 SamplerChoice = Literal["auto", "host", "device"]
 #: ``--sampler`` choices: where training batches are gathered.
 SAMPLERS: tuple[str, ...] = get_args(SamplerChoice)
-SeedBatchingChoice = Literal["vmap", "map"]
-#: ``--seed-batching`` choices (``s2a2_jax.train.step.SEED_BATCHING``).
-SEED_BATCHINGS: tuple[str, ...] = get_args(SeedBatchingChoice)
 
 #: The largest --image-size (px): the paper uses 224; 512 px already needs several GiB per
 #: stored episode and per batch, larger sizes exhaust memory after minutes of work.
@@ -312,9 +309,9 @@ class RunConfig:
     float32 batches), device (the dataset loaded once into the accelerator's memory, still
     quantized, and each batch gathered there: the same batches), or auto (device on a GPU when
     the dataset takes at most half of its memory, else host; host on a CPU)."""
-    seed_batching: Annotated[SeedBatchingChoice, choice_arg("seed_batching", SEED_BATCHINGS)] = (
-        "vmap"
-    )
+    seed_batching: Annotated[
+        vocab.SeedBatching, choice_arg("seed_batching", vocab.SEED_BATCHING)
+    ] = "vmap"
     """How the seeds of a step are batched: vmap (one vectorized program; a convolution whose
     kernel differs per seed becomes a grouped convolution) or map (the seeds one after another
     in the same program, with plain convolutions). The same updates to float32 rounding; a run

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from policies import base as pbase
+from s2a2_jax import vocab
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +139,7 @@ def make_rollout(
     policy_step=None,
     record_latents: bool = False,
     record_trace: bool = False,
+    n_seeds: int = 0,
 ):
     """A pure function ``(graphdef, params, rest, keys) -> outputs`` rolling out episodes.
 
@@ -154,10 +156,31 @@ def make_rollout(
             whether the policy re-planned at that step.
         record_trace: also return, per step and episode, the :data:`TRACE_KEYS` arrays
             (``frames["trace_<key>"]``, (T, N, ...)): where a failed episode lost its object.
+        n_seeds: S > 0: ``params`` and ``rest`` carry a leading axis of S seeds of one policy,
+            each played on the same N episodes (``keys``); the S x N environments step as one
+            batch and the seeds' policies act one after another (``lax.map``, so each
+            convolution stays a plain one: under ``vmap`` a kernel per seed makes it a grouped
+            convolution). The outputs carry a leading seed axis, ``(S, N, ...)``, as
+            :func:`seed_rollout`'s do. No video, latents or trace.
 
     Returns:
         The function; jit it (``graphdef`` static) or call :func:`evaluate`.
+
+    Raises:
+        ValueError: ``n_seeds`` with a ``policy_step``, video episodes, latents or a trace.
     """
+    if n_seeds < 0:
+        raise ValueError(f"n_seeds must be >= 0, got {n_seeds}")
+    if n_seeds and (policy_step is not None or n_video or record_latents or record_trace):
+        raise ValueError(
+            "a rollout over a seed axis (n_seeds > 0) keeps no video, latents or trace and "
+            f"needs the model's policy: got n_video={n_video}, record_latents={record_latents}, "
+            f"record_trace={record_trace}, policy_step={policy_step is not None}"
+        )
+    # With seeds, environment e of the S x N batch is episode e % N of seed e // N.
+    seeds = max(n_seeds, 1)
+    by_seed = lambda tree: jax.tree.map(lambda x: x.reshape(n_seeds, -1, *x.shape[1:]), tree)
+    flat = lambda tree: jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), tree)
 
     def pieces(n):
         """The pipeline's reset and step for a batch of ``n`` episodes."""
@@ -188,11 +211,16 @@ def make_rollout(
 
     def init(graphdef, params, rest, keys, reset_keys=None):
         """The carry at t = 0: ``(pipeline state, wrapper state, done, success, t_done)``."""
-        n = keys.shape[0]
+        n = keys.shape[0] * seeds
         if reset_keys is None:
             reset_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)
+        if n_seeds:
+            reset_keys = jnp.concatenate([reset_keys] * n_seeds)
         ps = pieces(n)[0](reset_keys)
-        if policy_step is None:
+        if n_seeds:
+            nobs = by_seed(pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs)))
+            ws = jax.vmap(cfg.exec_init)(nobs)
+        elif policy_step is None:
             ws = cfg.exec_init(pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs)))
         else:
             ws = jnp.zeros(())
@@ -202,13 +230,23 @@ def make_rollout(
     def body(graphdef, params, rest, keys, carry, t):
         """One control step: the policy acts on the current observation, the pipeline steps.
         Returns ``(carry, frames)``."""
-        n = keys.shape[0]
-        model = model_of(graphdef, params, rest)
+        n = keys.shape[0] * seeds
+        model = None if n_seeds else model_of(graphdef, params, rest)
         step = pieces(n)[1]
         ps, ws, done, success, t_done = carry
         key = jax.random.fold_in(jax.random.fold_in(keys[0], 1), t)
         vectors = jnp.zeros((n, 0), jnp.float32)  # the policy's vector input, for the trace
-        if policy_step is None:
+        if n_seeds:
+            from flax import nnx
+
+            def act(x):
+                p, r, w, o = x
+                return cfg.exec_step(nnx.merge(graphdef, p, r), w, o, key)
+
+            nobs = by_seed(pbase.normalize_obs(cfg, policy_obs(cfg, ps.obs)))
+            ws, a = jax.lax.map(act, (params, rest, ws, nobs))
+            a = pbase.unnormalize_actions(cfg, flat(a))
+        elif policy_step is None:
             pobs = policy_obs(cfg, ps.obs)
             if record_trace:
                 vectors = pbase.state_vector(cfg, pobs)
@@ -278,7 +316,7 @@ def make_rollout(
         else:  # a pipeline without objects (a test stand-in): the height is unknown
             target_pos = jnp.full((n, 3), jnp.nan, jnp.float32)
         metrics = dict(ps.env.metrics, success=success.astype(jnp.float32))
-        return {
+        out = {
             "success": success,
             "done": done,
             "steps_to_done": t_done,
@@ -287,8 +325,10 @@ def make_rollout(
             "sound_id": info["sound_id"],
             "source_pos": info["source_pos"],
             "sound_offset": getattr(ps, "sound_offset", jnp.zeros((n,), jnp.int32)),
-            "frames": frames,
         }
+        if n_seeds:
+            out = by_seed(out)
+        return dict(out, frames=frames)
 
     def rollout(graphdef, params, rest, keys, reset_keys=None):
         carry = init(graphdef, params, rest, keys, reset_keys)
@@ -444,6 +484,16 @@ def seed_rollout(rollout):
     return fn
 
 
+def compile_seed_rollout(pipeline, cfg, n_steps: int, n_seeds: int, seed_batching: str = "vmap"):
+    """The jitted rollout of ``n_seeds`` seeds on the same episodes for :func:`evaluate_seeds`'
+    ``compiled``: ``(graphdef, params, rest, keys) -> outputs (S, N, ...)``, the seeds'
+    policies vmapped (:func:`seed_rollout`) or one after another (``map``)."""
+    vocab.check_choice("seed_batching", seed_batching, vocab.SEED_BATCHING)
+    if seed_batching == "map":
+        return jax.jit(make_rollout(pipeline, cfg, n_steps, n_seeds=n_seeds), static_argnums=0)
+    return jax.jit(seed_rollout(make_rollout(pipeline, cfg, n_steps)), static_argnums=0)
+
+
 def evaluate_seeds(
     pipeline,
     cfg,
@@ -454,6 +504,7 @@ def evaluate_seeds(
     compiled=None,
     vmapped: bool | None = None,
     on_episodes=None,
+    seed_batching: str = "vmap",
 ) -> list[EvalResult]:
     """:func:`evaluate` for several seeds of one policy on the same ``n_episodes`` episodes.
 
@@ -466,15 +517,23 @@ def evaluate_seeds(
         pipeline, cfg, key, n_episodes, n_steps: as for :func:`evaluate`.
         model_states: ``(graphdef, params, rest)`` whose ``params`` and ``rest`` carry a leading
             seed axis (a multi-seed :class:`~s2a2_jax.train.step.TrainState`'s).
-        compiled: a ``jax.jit(seed_rollout(make_rollout(...)), static_argnums=0)`` to reuse
-            (the vmapped form; the other compiles one rollout for all its seeds).
+        compiled: the one-rollout form's compiled function to reuse
+            (:func:`compile_seed_rollout`); the other form compiles one rollout for all seeds.
         vmapped: run the seeds as one rollout (None: everywhere but on the CPU, where
             :func:`evaluate` runs one episode per call and the seeds run one after another).
         on_episodes: as for :func:`evaluate`, counting the episodes of all seeds.
+        seed_batching: how the one rollout batches the seeds' policies (the environments are
+            one batch either way): ``vmap`` (:func:`seed_rollout`) or ``map`` (one seed's
+            policy after another: :func:`make_rollout` with ``n_seeds``).
 
     Returns:
         One :class:`EvalResult` per seed.
+
+    Raises:
+        ValueError: no episodes or steps, ``params`` and ``rest`` without one shared seed axis,
+            or an unknown ``seed_batching``.
     """
+    vocab.check_choice("seed_batching", seed_batching, vocab.SEED_BATCHING)
     if n_episodes < 1 or n_steps < 1:
         raise ValueError(f"n_episodes and n_steps must be >= 1, got {n_episodes}, {n_steps}")
     graphdef, params, rest = model_states
@@ -506,7 +565,7 @@ def evaluate_seeds(
             )
         return results
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_episodes))
-    fn = compiled or jax.jit(seed_rollout(make_rollout(pipeline, cfg, n_steps)), static_argnums=0)
+    fn = compiled or compile_seed_rollout(pipeline, cfg, n_steps, n_seeds, seed_batching)
     out = jax.device_get(fn(graphdef, params, rest, keys))
     if on_episodes is not None:
         on_episodes(n_seeds * n_episodes, n_seeds * n_episodes)

@@ -56,6 +56,12 @@ if ALL_CONDITIONS != CONDITIONS + DIAGNOSTIC_CONDITIONS:
 POLICY_PRESETS: tuple[str, ...] = get_args(PolicyPreset)
 #: Stages of ``train.py``.
 STAGES: tuple[str, ...] = get_args(Stage)
+SeedBatching = Literal["vmap", "map"]
+#: How the seeds of one policy share a program (a training step, an evaluation rollout):
+#: ``vmap`` (one vectorized program: a convolution whose kernel differs per seed becomes one
+#: grouped convolution of S groups) or ``map`` (``lax.map``: the seeds one after another in the
+#: same program, each with plain convolutions; the same results to float32 rounding).
+SEED_BATCHING: tuple[str, ...] = get_args(SeedBatching)
 
 
 def closest(value: Any, valid: Iterable[Any]) -> str | None:

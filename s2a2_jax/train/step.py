@@ -304,11 +304,8 @@ def tree_all_finite(tree: Any) -> jax.Array:
     return jnp.all(jnp.stack(ok)) if ok else jnp.asarray(True)
 
 
-#: How the seeds of one training step are batched: ``vmap`` (one vectorized program: a
-#: convolution whose kernel differs per seed becomes one grouped convolution of S groups) or
-#: ``map`` (``lax.map``: the seeds one after another inside the same program, each with plain
-#: convolutions; the same results to float32 rounding).
-SEED_BATCHING: tuple[str, ...] = ("vmap", "map")
+#: How the seeds of one training step are batched (``vocab.SEED_BATCHING``).
+SEED_BATCHING: tuple[str, ...] = vocab.SEED_BATCHING
 
 
 def check_seed_batching(seed_batching: str) -> str:

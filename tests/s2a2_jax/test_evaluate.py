@@ -189,9 +189,10 @@ class _PolicyPipeline(_ToyPipeline):
 
 
 def test_seeds_in_one_rollout_equal_each_seed_alone():
-    """Three seeds' policies stepped as one vmapped rollout give each seed the outcome, end step
-    and records that evaluating it alone on the same episodes gives (and the seeds differ, so a
-    rollout that ran one seed's parameters for all would fail)."""
+    """Three seeds' policies stepped as one rollout (vmapped, or their policies one after
+    another on one batch of environments) give each seed the outcome, end step and records that
+    evaluating it alone on the same episodes gives (and the seeds differ, so a rollout that ran
+    one seed's parameters for all would fail)."""
     import policies
     from policies import base
 
@@ -208,16 +209,25 @@ def test_seeds_in_one_rollout_equal_each_seed_alone():
     key, n, t = jax.random.key(4), 5, 40
     together = ev.evaluate_seeds(pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=True)
     apart = ev.evaluate_seeds(pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=False)
-    assert len(together) == len(apart) == 3
+    mapped = ev.evaluate_seeds(
+        pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=True, seed_batching="map"
+    )
+    assert len(together) == len(apart) == len(mapped) == 3
     one = ev.compile_rollout(pipe, ev.make_rollout(pipe, cfg, t))  # compiled once for all
-    for s, res in enumerate(together):
+    for s in range(3):
         alone = ev.evaluate(pipe, cfg, splits[s], key, n_episodes=n, n_steps=t, compiled=one)
         np.testing.assert_array_equal(apart[s].steps_to_done, alone.steps_to_done)
-        np.testing.assert_array_equal(res.success, alone.success)
-        np.testing.assert_array_equal(res.steps_to_done, alone.steps_to_done)
-        for a, b in zip(res.records, alone.records, strict=True):
-            np.testing.assert_allclose(a.pop("target_pos"), b.pop("target_pos"), rtol=1e-5)
-            assert a == b
+        for res in (together[s], mapped[s]):
+            np.testing.assert_array_equal(res.success, alone.success)
+            np.testing.assert_array_equal(res.steps_to_done, alone.steps_to_done)
+            for a, b in zip(res.records, alone.records, strict=True):
+                a, b = dict(a), dict(b)
+                np.testing.assert_allclose(a.pop("target_pos"), b.pop("target_pos"), rtol=1e-5)
+                assert a == b
     assert len({tuple(r.steps_to_done) for r in together}) > 1, "the seeds acted alike"
     with pytest.raises(ValueError, match="leading seed axis"):
         ev.evaluate_seeds(pipe, cfg, (graphdef, params, splits[0][2]), key, n, t, vmapped=True)
+    with pytest.raises(ValueError, match="unknown seed_batching 'scan'"):
+        ev.evaluate_seeds(pipe, cfg, (graphdef, params, rest), key, n, t, seed_batching="scan")
+    with pytest.raises(ValueError, match="keeps no video"):
+        ev.make_rollout(pipe, cfg, t, n_video=1, n_seeds=3)
