@@ -2,7 +2,7 @@
 # Every GPU benchmark figure, on the offline GPU machine (see README.md here), in parts that
 # each fit one 10-minute device call.
 # Usage there (with .whl carried):
-#   bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile|stepgaps|policies|pi0]
+#   bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile|stepgaps|seeds|policies|pi0]
 #   open:  expert success, collection, policy steps and export latency
 #   export: select_action latency of the exported torch programs
 #   speed: renderer, front-end, cameras and env throughput
@@ -13,6 +13,9 @@
 #            folder: as it is, traced (its idle gaps by size); its optimizer on one flattened
 #            vector (--flat-optimizer), traced; XLA's command buffers (CUDA graphs) off
 #            (PROFILE_PRESET=tiny runs the same on a CPU, to check the script)
+#   seeds:   ACT's paper-preset step of the cell, 3 seeds of batch 8 (s2a2), vmapped and mapped
+#            (--seed-batching vmap,map: grouped against plain convolutions) in one process per
+#            dtype of PROFILE_DTYPES, each row traced and its ops ranked, in OUTDIR/seeds_<dtype>/
 #   policies: the policies of POLICIES (required, e.g. POLICIES=vqbet; one per call) at the paper
 #            preset, each condition of CONDITIONS (default "s2a2 baseline") in its own process,
 #            fp32/TF32 and bf16, training at batch 32 and inference at batch 8, in
@@ -75,6 +78,15 @@ if [[ $part == stepgaps ]]; then
   ranked "$out/flat_optimizer"
   XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" S2A2_BENCH_DIR="$out/no_command_buffers" \
     run 170 "${step[@]}"
+fi
+if [[ $part == seeds ]]; then
+  for dt in ${PROFILE_DTYPES:-float32 bfloat16}; do
+    S2A2_BENCH_DIR="$out/seeds_$dt" run 280 benchmarks/policy_step.py \
+      --preset "${PROFILE_PRESET:-paper}" --policies act --conditions s2a2 --batch 8 --n-seeds 3 \
+      --seed-batching vmap,map --dtype "$dt" --skip-infer --n-repeat 10 \
+      --trace-dir "$out/seeds_$dt/traces"
+    ranked "$out/seeds_$dt"
+  done
 fi
 if [[ $part == policies ]]; then
   [[ -n ${POLICIES:-} ]] || { echo "policies: set POLICIES, e.g. POLICIES=vqbet" >&2; exit 2; }
