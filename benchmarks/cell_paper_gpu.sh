@@ -10,7 +10,7 @@
 # train: $STEPS (default 1500) steps of the paper's training run (batch 8 per seed, 3 vmapped
 #   seeds, the paper's step count replaced by $STEPS only) once per variant of $VARIANTS
 #   (``--sampler``: host threads or the device-resident dataset; _bf16: bf16 compute; _flat:
-#   the flat optimizer; _map: the seeds one after another, ``--seed-batching map``), each with the GPU's
+#   the flat optimizer; _map / _matmul: ``--seed-batching map`` / ``matmul``), each with the GPU's
 #   utilization sampled by nvidia-smi every 200 ms; the steps/s of its log intervals after the
 #   first (which holds the compile) give the time the paper's step count would take.
 # eval: the first variant's run evaluated as the paper does (100 episodes x 3 seeds of up to 700
@@ -59,6 +59,7 @@ for stage in $stages; do
         [[ "$v" == *_bf16* ]] && extra+=(--model.dtype bfloat16)
         [[ "$v" == *_flat* ]] && extra+=(--flat-optimizer)
         [[ "$v" == *_map* ]] && extra+=(--seed-batching map)
+        [[ "$v" == *_matmul* ]] && extra+=(--seed-batching matmul)
         name="${task}_${policy}_${cond}_${v}"
         nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv,noheader \
           -lms 200 > "$work/util_$v.csv" 2>/dev/null &

@@ -13,8 +13,9 @@
 #            folder: as it is, traced (its idle gaps by size); its optimizer on one flattened
 #            vector (--flat-optimizer), traced; XLA's command buffers (CUDA graphs) off
 #            (PROFILE_PRESET=tiny runs the same on a CPU, to check the script)
-#   seeds:   ACT's paper-preset step of the cell, 3 seeds of batch 8 (s2a2), vmapped and mapped
-#            (--seed-batching vmap,map: grouped against plain convolutions) in one process per
+#   seeds:   ACT's paper-preset step of the cell, 3 seeds of batch 8 (s2a2), vmapped, mapped and
+#            vmapped with matmul convolutions (--seed-batching vmap,map,matmul: grouped
+#            convolutions against plain ones against batched matmuls) in one process per
 #            dtype of PROFILE_DTYPES, each row traced and its ops ranked, in OUTDIR/seeds_<dtype>/
 #   policies: the policies of POLICIES (required, e.g. POLICIES=vqbet; one per call) at the paper
 #            preset, each condition of CONDITIONS (default "s2a2 baseline") in its own process,
@@ -83,7 +84,7 @@ if [[ $part == seeds ]]; then
   for dt in ${PROFILE_DTYPES:-float32 bfloat16}; do
     S2A2_BENCH_DIR="$out/seeds_$dt" run 280 benchmarks/policy_step.py \
       --preset "${PROFILE_PRESET:-paper}" --policies act --conditions s2a2 --batch 8 --n-seeds 3 \
-      --seed-batching vmap,map --dtype "$dt" --skip-infer --n-repeat 10 \
+      --seed-batching vmap,map,matmul --dtype "$dt" --skip-infer --n-repeat 10 \
       --trace-dir "$out/seeds_$dt/traces"
     ranked "$out/seeds_$dt"
   done

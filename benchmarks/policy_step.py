@@ -56,6 +56,7 @@ import policies  # noqa: E402
 from benchmarks._flops import FlopCount, matmul_flops  # noqa: E402
 from benchmarks._harness import parse_batches, print_table, time_fn, write_json  # noqa: E402
 from policies import base  # noqa: E402
+from policies.encoders import convolutions_as_matmuls  # noqa: E402
 
 #: LeRobot 0.6.1's ACT on one H100 (eager): ms per training step and per inferred chunk, by batch.
 LEROBOT_H100_ACT = {"train_ms": {8: 45.8, 64: 75.6}, "infer_ms": {8: 12.5}}
@@ -134,8 +135,9 @@ def _train_program(
 
     ``args`` are arrays for one seed, unless ``abstract``; for ``n_seeds`` > 1 or with
     ``abstract`` they are shapes only (``jax.ShapeDtypeStruct``) and ``init()`` builds them.
-    ``seed_batching`` (``n_seeds`` > 1): ``vmap`` the step over the seeds, or ``map`` them one
-    after another in the program (``lax.map``), as the trainer's option of that name does.
+    ``seed_batching`` (``n_seeds`` > 1): ``vmap`` the step over the seeds, ``map`` them one
+    after another in the program (``lax.map``), or ``matmul`` (vmapped, the image convolutions
+    as patches times kernel), as the trainer's option of that name does.
     """
     opt = make_optimizer(cfg, flat_optimizer)
     grad_fn = jax.value_and_grad(base.loss_fn, argnums=1, has_aux=True)
@@ -169,6 +171,12 @@ def _train_program(
     key = jax.random.split(jax.random.key(2), n_seeds)
     if seed_batching == "map":
         seeded = lambda *args: jax.lax.map(lambda a: step(*a), args)
+    elif seed_batching == "matmul":
+
+        def seeded(*args):
+            with convolutions_as_matmuls():
+                return jax.vmap(step)(*args)
+
     else:
         seeded = jax.vmap(step)
     jstep = jax.jit(seeded, donate_argnums=(0, 1, 2))
@@ -317,8 +325,9 @@ def main(argv=None):
         "--seed-batching",
         default="vmap",
         help="with --n-seeds > 1, comma list of how the seeds are batched, each a row: vmap "
-        "(one vectorized program: a convolution with a kernel per seed becomes a grouped one) "
-        "or map (the seeds one after another, plain convolutions)",
+        "(one vectorized program: a convolution with a kernel per seed becomes a grouped one), "
+        "map (the seeds one after another, plain convolutions) or matmul (vmapped, the image "
+        "convolutions as patches times kernel: batched matmuls)",
     )
     p.add_argument(
         "--count-only",
@@ -337,9 +346,9 @@ def main(argv=None):
     if a.n_seeds < 1:
         p.error(f"--n-seeds must be an integer >= 1, got {a.n_seeds}")
     seed_batchings = [x for x in a.seed_batching.split(",") if x]
-    bad = [x for x in seed_batchings if x not in ("vmap", "map")]
+    bad = [x for x in seed_batchings if x not in ("vmap", "map", "matmul")]
     if bad or not seed_batchings:
-        p.error(f"--seed-batching takes vmap and/or map, got {a.seed_batching!r}")
+        p.error(f"--seed-batching takes a comma list of vmap, map, matmul; got {a.seed_batching!r}")
     if a.n_seeds == 1:
         seed_batchings = ["vmap"]
     gpu = jax.default_backend() == "gpu"

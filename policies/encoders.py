@@ -11,12 +11,19 @@ parameters. Norm types (``norm=``):
 * ``"bn"``: trainable BatchNorm (``train=True`` uses batch statistics and updates the running
   ``nnx.BatchStat`` with momentum 0.1 as torch does).
 * ``"group"``: GroupNorm with ``channels // 16`` groups (LeRobot's Diffusion replacement for BN).
+
+Every 2-D convolution goes through :func:`conv2d`: XLA's convolution, or, inside
+:func:`convolutions_as_matmuls`, the same product computed as image patches times the flattened
+kernel. The second is for a program vmapped over seeds with a kernel each: there XLA's
+convolution becomes one grouped convolution of the seeds, the matmul form a batched matmul.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +38,59 @@ from s2a2_jax.vocab import check_choice, unknown
 
 NORMS = ("frozen_bn", "bn", "group")
 _BN_EPS = 1e-5
+
+
+_AS_MATMULS = contextvars.ContextVar("convolutions_as_matmuls", default=False)
+
+
+@contextlib.contextmanager
+def convolutions_as_matmuls(on: bool = True) -> Iterator[None]:
+    """While active, functions *traced* compute :func:`conv2d` as patches times kernel.
+
+    It changes what a trace contains, not a compiled program: wrap the traced function (the
+    body of a ``jax.jit``), and give the two forms their own ``jax.jit`` objects.
+    """
+    token = _AS_MATMULS.set(bool(on))
+    try:
+        yield
+    finally:
+        _AS_MATMULS.reset(token)
+
+
+def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0) -> jax.Array:
+    """NHWC x HWIO convolution, symmetric zero padding, as PyTorch's ``conv2d`` (cross-
+    correlation): XLA's convolution, or inside :func:`convolutions_as_matmuls` the k x k
+    shifted (strided) views of the padded image concatenated on the channel axis, times the
+    kernel reshaped to ``(k * k * c_in, c_out)`` (the same sums in another order).
+
+    Args:
+        x: (B, H, W, c_in).
+        kernel: (k, k, c_in, c_out), square.
+        stride, padding: as PyTorch's (one value for both axes).
+
+    Returns:
+        (B, (H + 2 padding - k) // stride + 1, ..., c_out), in the inputs' dtype.
+    """
+    if not _AS_MATMULS.get():
+        return jax.lax.conv_general_dilated(
+            x,
+            kernel,
+            window_strides=(stride, stride),
+            padding=((padding, padding), (padding, padding)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+    k, _, c_in, c_out = kernel.shape
+    if padding:
+        x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    h = (x.shape[1] - k) // stride + 1
+    w = (x.shape[2] - k) // stride + 1
+    views = [
+        x[:, i : i + stride * (h - 1) + 1 : stride, j : j + stride * (w - 1) + 1 : stride, :]
+        for i in range(k)
+        for j in range(k)
+    ]
+    patches = views[0] if len(views) == 1 else jnp.concatenate(views, axis=-1)
+    return patches @ kernel.reshape(k * k * c_in, c_out)
 
 
 def _kaiming_fan_out(key, shape):
@@ -54,14 +114,7 @@ class Conv2d(nnx.Module):
 
     def apply(self, x, kernel, bias=None):
         """Convolution with a given (possibly BN-folded) kernel and bias."""
-        p = self.padding
-        y = jax.lax.conv_general_dilated(
-            x.astype(self.dtype),
-            kernel.astype(self.dtype),
-            window_strides=(self.stride, self.stride),
-            padding=((p, p), (p, p)),
-            dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        )
+        y = conv2d(x.astype(self.dtype), kernel.astype(self.dtype), self.stride, self.padding)
         if bias is not None:
             y = y + bias.astype(self.dtype)
         return y

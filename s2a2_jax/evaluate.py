@@ -487,11 +487,22 @@ def seed_rollout(rollout):
 def compile_seed_rollout(pipeline, cfg, n_steps: int, n_seeds: int, seed_batching: str = "vmap"):
     """The jitted rollout of ``n_seeds`` seeds on the same episodes for :func:`evaluate_seeds`'
     ``compiled``: ``(graphdef, params, rest, keys) -> outputs (S, N, ...)``, the seeds'
-    policies vmapped (:func:`seed_rollout`) or one after another (``map``)."""
+    policies vmapped (:func:`seed_rollout`), one after another (``map``) or vmapped with their
+    convolutions as batched matmuls (``matmul``)."""
     vocab.check_choice("seed_batching", seed_batching, vocab.SEED_BATCHING)
     if seed_batching == "map":
         return jax.jit(make_rollout(pipeline, cfg, n_steps, n_seeds=n_seeds), static_argnums=0)
-    return jax.jit(seed_rollout(make_rollout(pipeline, cfg, n_steps)), static_argnums=0)
+    fn = seed_rollout(make_rollout(pipeline, cfg, n_steps))
+    if seed_batching == "matmul":
+        from policies.encoders import convolutions_as_matmuls
+
+        vmapped = fn
+
+        def fn(*args):
+            with convolutions_as_matmuls():
+                return vmapped(*args)
+
+    return jax.jit(fn, static_argnums=0)
 
 
 def evaluate_seeds(
@@ -523,8 +534,9 @@ def evaluate_seeds(
             :func:`evaluate` runs one episode per call and the seeds run one after another).
         on_episodes: as for :func:`evaluate`, counting the episodes of all seeds.
         seed_batching: how the one rollout batches the seeds' policies (the environments are
-            one batch either way): ``vmap`` (:func:`seed_rollout`) or ``map`` (one seed's
-            policy after another: :func:`make_rollout` with ``n_seeds``).
+            one batch either way): ``vmap`` (:func:`seed_rollout`), ``map`` (one seed's policy
+            after another: :func:`make_rollout` with ``n_seeds``) or ``matmul`` (vmapped, the
+            convolutions as batched matmuls).
 
     Returns:
         One :class:`EvalResult` per seed.

@@ -56,11 +56,13 @@ if ALL_CONDITIONS != CONDITIONS + DIAGNOSTIC_CONDITIONS:
 POLICY_PRESETS: tuple[str, ...] = get_args(PolicyPreset)
 #: Stages of ``train.py``.
 STAGES: tuple[str, ...] = get_args(Stage)
-SeedBatching = Literal["vmap", "map"]
+SeedBatching = Literal["vmap", "map", "matmul"]
 #: How the seeds of one policy share a program (a training step, an evaluation rollout):
 #: ``vmap`` (one vectorized program: a convolution whose kernel differs per seed becomes one
-#: grouped convolution of S groups) or ``map`` (``lax.map``: the seeds one after another in the
-#: same program, each with plain convolutions; the same results to float32 rounding).
+#: grouped convolution of S groups), ``map`` (``lax.map``: the seeds one after another in the
+#: same program, each with plain convolutions) or ``matmul`` (vmapped, every 2-D convolution
+#: computed as image patches times its kernel: a matmul batched over the seeds,
+#: ``policies.encoders.conv2d``). The same results to float32 rounding.
 SEED_BATCHING: tuple[str, ...] = get_args(SeedBatching)
 
 

@@ -27,6 +27,7 @@ import numpy as np
 import optax
 from flax import nnx, struct
 
+from policies.encoders import convolutions_as_matmuls
 from s2a2_jax import vocab
 
 
@@ -332,12 +333,15 @@ def make_multi_seed_step(
         one: the plain one-seed step of :func:`make_train_step` (``jit=False``).
         n_seeds: S.
         per_seed_batch: batches are ``(S, B, ...)`` instead of ``(B, ...)``.
-        seed_batching: ``vmap`` or ``map`` (:data:`SEED_BATCHING`). Under ``vmap`` each
-            convolution of a policy with its own kernel per seed is batched by XLA as a
-            grouped convolution (``feature_group_count = S``, and its weight gradient a
-            ``batch_group_count`` one), which some GPU libraries run far slower than S plain
-            ones; ``map`` steps the seeds one after another with plain convolutions, at the
-            cost of the parallelism across seeds of the matmuls and elementwise work.
+        seed_batching: ``vmap``, ``map`` or ``matmul`` (:data:`SEED_BATCHING`). Under
+            ``vmap`` each convolution of a policy with its own kernel per seed is batched by
+            XLA as a grouped convolution (``feature_group_count = S``), which some GPU
+            libraries run far slower than S plain ones; ``map`` steps the seeds one after
+            another with plain convolutions, at the cost of the parallelism across seeds of
+            the matmuls and elementwise work; ``matmul`` keeps the ``vmap`` and computes every
+            2-D convolution of the policies' encoders as image patches times kernel
+            (``policies.encoders.convolutions_as_matmuls``): one matmul batched over the
+            seeds, for more memory traffic (the patches are k x k copies of the image).
 
     Raises:
         ValueError: an unknown ``seed_batching``.
@@ -352,6 +356,9 @@ def make_multi_seed_step(
             b = squeeze(batch) if per_seed_batch else batch
             out = one(squeeze(state), squeeze(opt_state), b, keys[0])
             return jax.tree.map(lambda x: x[None], out)
+        if seed_batching == "matmul":
+            with convolutions_as_matmuls():
+                return jax.vmap(one, in_axes=(0, 0, batch_axis, 0))(state, opt_state, batch, keys)
         if seed_batching == "map":
             if per_seed_batch:
                 return jax.lax.map(lambda a: one(*a), (state, opt_state, batch, keys))

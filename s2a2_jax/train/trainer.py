@@ -106,9 +106,9 @@ class Trainer(FitLoop):
             few per parameter array (ACT's paper-preset step at batch 64 on an H200: 52.6 ->
             47.1 ms, pipelined 54.3 -> 43.7 ms). Its optimizer state is that vector, so a run
             resumes only with the setting it was saved with (stored in the checkpoint).
-        seed_batching: how the seeds of a step are batched, ``vmap`` or ``map``
+        seed_batching: how the seeds of a step are batched, ``vmap``, ``map`` or ``matmul``
             (``step.SEED_BATCHING``; see ``step.make_multi_seed_step``): the same updates to
-            float32 rounding, so a run resumes under either.
+            float32 rounding, so a run resumes under any.
         lr_scale: multiplier on the preset's learning rates.
         grad_clip_norm: override of the preset's clip (``-1``: the preset's; None: off).
         phases: override of the config's phases (see ``step.phases_of``).

@@ -101,6 +101,17 @@ def test_torchvision_weights_reproduce_features(torch_net, norm, tmp_path):
     assert np.abs(ref).max() > 0.1  # a real comparison, not of zeros
     np.testing.assert_allclose(out, ref, atol=1e-4, rtol=0)
 
+    # The convolutions as patches times kernel (E.conv2d's other form), traced in a jit of
+    # their own: the same features.
+    def as_matmuls(m, x):
+        with E.convolutions_as_matmuls():
+            return m(x, train=False)
+
+    lowered = jax.jit(as_matmuls).lower(m, jnp.asarray(x.transpose(0, 2, 3, 1)))
+    assert "convolution" not in lowered.as_text()
+    out = np.asarray(lowered.compile()(m, jnp.asarray(x.transpose(0, 2, 3, 1))))
+    np.testing.assert_allclose(out, ref, atol=1e-4, rtol=0)
+
 
 def test_missing_key_and_other_in_channels(torch_net):
     sd = _state_dict(torch_net)

@@ -189,10 +189,10 @@ class _PolicyPipeline(_ToyPipeline):
 
 
 def test_seeds_in_one_rollout_equal_each_seed_alone():
-    """Three seeds' policies stepped as one rollout (vmapped, or their policies one after
-    another on one batch of environments) give each seed the outcome, end step and records that
-    evaluating it alone on the same episodes gives (and the seeds differ, so a rollout that ran
-    one seed's parameters for all would fail)."""
+    """Three seeds' policies stepped as one rollout (vmapped, their policies one after another
+    on one batch of environments, or vmapped with matmul convolutions) give each seed the
+    outcome, end step and records that evaluating it alone on the same episodes gives (and the
+    seeds differ, so a rollout that ran one seed's parameters for all would fail)."""
     import policies
     from policies import base
 
@@ -209,15 +209,18 @@ def test_seeds_in_one_rollout_equal_each_seed_alone():
     key, n, t = jax.random.key(4), 5, 40
     together = ev.evaluate_seeds(pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=True)
     apart = ev.evaluate_seeds(pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=False)
-    mapped = ev.evaluate_seeds(
-        pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=True, seed_batching="map"
+    mapped, matmul = (
+        ev.evaluate_seeds(
+            pipe, cfg, (graphdef, params, rest), key, n, t, vmapped=True, seed_batching=form
+        )
+        for form in ("map", "matmul")
     )
-    assert len(together) == len(apart) == len(mapped) == 3
+    assert len(together) == len(apart) == len(mapped) == len(matmul) == 3
     one = ev.compile_rollout(pipe, ev.make_rollout(pipe, cfg, t))  # compiled once for all
     for s in range(3):
         alone = ev.evaluate(pipe, cfg, splits[s], key, n_episodes=n, n_steps=t, compiled=one)
         np.testing.assert_array_equal(apart[s].steps_to_done, alone.steps_to_done)
-        for res in (together[s], mapped[s]):
+        for res in (together[s], mapped[s], matmul[s]):
             np.testing.assert_array_equal(res.success, alone.success)
             np.testing.assert_array_equal(res.steps_to_done, alone.steps_to_done)
             for a, b in zip(res.records, alone.records, strict=True):

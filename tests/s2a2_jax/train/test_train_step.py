@@ -13,6 +13,7 @@ from flax import nnx
 from tiny_policy import leaves, make_batches, tiny_config, to_numpy
 
 from policies.base import OptimizerPreset
+from policies.encoders import conv2d
 from s2a2_jax.train import optim
 from s2a2_jax.train import step as step_lib
 
@@ -120,13 +121,8 @@ def _conv_seed_step(state, opt_state, batch, key):
     """A one-seed step of two convolutions with their own kernels: SGD on a squared error (the
     second layer's input differs per seed even when the batch is shared)."""
 
-    def conv(x, w):
-        return jax.lax.conv_general_dilated(
-            x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
-        )
-
     def loss(p):
-        y = conv(jnp.tanh(conv(batch["x"], p["w1"])), p["w2"])
+        y = conv2d(jnp.tanh(conv2d(batch["x"], p["w1"], 2, 1)), p["w2"], 1, 1)
         return jnp.mean((y - jax.random.normal(key, y.shape)) ** 2)
 
     value, g = jax.value_and_grad(loss)(state.params)
@@ -135,9 +131,10 @@ def _conv_seed_step(state, opt_state, batch, key):
 
 
 @pytest.mark.parametrize("per_seed_batch", [True, False])
-def test_seed_batching_map_steps_each_seed_with_plain_convolutions(per_seed_batch):
-    """Under vmap the seeds' convolutions (kernels differing per seed) are one grouped
-    convolution; the map form has none and gives the same seeds' updates and losses."""
+def test_seed_batching_forms_make_the_same_updates_without_grouped_convolutions(per_seed_batch):
+    """Under vmap the seeds' convolutions (kernels differing per seed) are grouped
+    convolutions; the map form has only plain ones, the matmul form none (batched matmuls), and
+    both give the vmapped form's updates and losses."""
     n = 3
     ks = jax.random.split(jax.random.key(0), 4)
     state = step_lib.TrainState(
@@ -166,14 +163,17 @@ def test_seed_batching_map_steps_each_seed_with_plain_convolutions(per_seed_batc
     }
     assert groups["vmap"] and max(groups["vmap"]) == n
     assert groups["map"] and max(groups["map"]) == 1
-    (s_v, _, m_v), (s_m, _, m_m) = out["vmap"], out["map"]
-    for name in ("w1", "w2"):
-        np.testing.assert_allclose(s_m.params[name], s_v.params[name], rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(m_m["loss"], m_v["loss"], rtol=1e-5)
-    np.testing.assert_array_equal(s_m.step, np.ones(n))
-    # the seeds differ (distinct kernels and keys): a map that reused one seed would fail here
-    assert not np.allclose(m_m["loss"][0], m_m["loss"][1])
-    with pytest.raises(ValueError, match=r"unknown seed_batching 'loop'; valid: vmap, map"):
+    assert groups["matmul"] == [] and "dot_general" in text["matmul"]
+    s_v, _, m_v = out["vmap"]
+    for form in ("map", "matmul"):
+        s_f, _, m_f = out[form]
+        for name in ("w1", "w2"):
+            np.testing.assert_allclose(s_f.params[name], s_v.params[name], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(m_f["loss"], m_v["loss"], rtol=1e-5)
+        np.testing.assert_array_equal(s_f.step, np.ones(n))
+        # the seeds differ (distinct kernels and keys): a form that reused one would fail here
+        assert not np.allclose(m_f["loss"][0], m_f["loss"][1])
+    with pytest.raises(ValueError, match=r"unknown seed_batching 'loop'; valid: vmap, map, matmul"):
         step_lib.make_multi_seed_step(
             _conv_seed_step, n_seeds=n, per_seed_batch=True, seed_batching="loop"
         )
