@@ -185,15 +185,23 @@ def _train_program(
 
 
 def bench_train(
-    cfg, batch_size, n_repeat, trace_dir=None, flat_optimizer=False, n_seeds=1, seed_batching="vmap"
+    cfg,
+    batch_size,
+    n_repeat,
+    trace_dir=None,
+    flat_optimizer=False,
+    n_seeds=1,
+    seed_batching="vmap",
+    compile_only=False,
 ):
     """Times one training step; ``n_seeds`` > 1: the step of that many seeds vmapped over a
     leading seed axis, as the trainer runs them. Returns ``(times, flops, n_params, memory,
     count)`` (``count``: :func:`benchmarks._flops.matmul_flops` of the step); ``times`` is None
-    when the program's memory exceeds the device's (then only compiled, from abstract shapes:
-    nothing is allocated)."""
+    when the program's memory exceeds the device's or with ``compile_only`` (then only
+    compiled, from abstract shapes: nothing is allocated; ``memory`` then holds
+    ``aot_compile_s``)."""
     jstep, args, batch, key, init = _train_program(
-        cfg, batch_size, flat_optimizer, n_seeds, seed_batching=seed_batching
+        cfg, batch_size, flat_optimizer, n_seeds, abstract=compile_only, seed_batching=seed_batching
     )
     count = _count(jstep, *args, batch, key)
     t0 = time.perf_counter()
@@ -202,6 +210,8 @@ def bench_train(
     flops = flops_of(compiled)
     memory = memory_of(compiled)
     n_params = base.count_params(args[0]) // n_seeds
+    if compile_only:
+        return None, flops, n_params, (memory or {}) | {"aot_compile_s": aot_s}, count
     limit = device_memory_limit()
     if memory and limit and memory["total_bytes"] > limit:
         return None, flops, n_params, memory | {"device_limit_bytes": limit}, count
@@ -330,6 +340,12 @@ def main(argv=None):
         "convolutions as patches times kernel: batched matmuls)",
     )
     p.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="compile each training program from its shapes and record its memory (XLA's "
+        "buffer assignment on this backend), FLOP counts and compile time; nothing is run",
+    )
+    p.add_argument(
         "--count-only",
         action="store_true",
         help="only count each program's matmul FLOPs from its shapes (traced, not compiled or "
@@ -351,6 +367,8 @@ def main(argv=None):
         p.error(f"--seed-batching takes a comma list of vmap, map, matmul; got {a.seed_batching!r}")
     if a.n_seeds == 1:
         seed_batchings = ["vmap"]
+    if a.compile_only:
+        a.skip_infer = True  # training programs only
     gpu = jax.default_backend() == "gpu"
     preset = a.preset or ("paper" if gpu else "tiny")
     train_batches = parse_batches(a.batch or ("8,64" if gpu else "4"))
@@ -367,6 +385,7 @@ def main(argv=None):
         "tf32": not a.no_tf32,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "flat_optimizer": a.flat_optimizer,
+        "compile_only": a.compile_only,
         "n_seeds": a.n_seeds,
         "seed_batching": seed_batchings,
         "results": results,
@@ -437,12 +456,33 @@ def main(argv=None):
                             tag = f"_{sb}" if a.n_seeds > 1 else ""
                             tdir = os.path.join(a.trace_dir, f"{name}_{cond}_{dtype}_b{b}{tag}")
                         t, flops, n_params, mem, count = bench_train(
-                            cfg, b, n_repeat, tdir, a.flat_optimizer, a.n_seeds, sb
+                            cfg, b, n_repeat, tdir, a.flat_optimizer, a.n_seeds, sb, a.compile_only
                         )
                     except Exception as e:  # e.g. out of memory: record it, go on
                         failed("train", f"{type(e).__name__}: {e}", **key)
                         continue
-                    gb = mem["total_bytes"] / 1e9 if mem else 0.0
+                    gb = mem["total_bytes"] / 1e9 if mem and "total_bytes" in mem else 0.0
+                    if t is None and a.compile_only:
+                        print(
+                            f"{name} {cond} {dtype} {what} batch {b}: compiled in "
+                            f"{mem['aot_compile_s']:.1f} s, {gb:.2f} GB, "
+                            f"{count.flops / 1e12:.4g} TFLOP (matmul)",
+                            flush=True,
+                        )
+                        results.append(
+                            dict(
+                                **key,
+                                kind="train",
+                                compiled_only=True,
+                                n_seeds=a.n_seeds,
+                                n_params=n_params,
+                                flops=flops,
+                                matmul_flops=None if math.isnan(count.flops) else count.flops,
+                                memory=mem,
+                            )
+                        )
+                        write_json("policy_step", payload)
+                        continue
                     if t is None:
                         need, have = gb, mem["device_limit_bytes"] / 1e9
                         failed(
