@@ -133,7 +133,7 @@ def _periodic_eval_s(seeds: dict | None) -> float | None:
     the faster form measured by ``benchmarks/eval_seeds.py`` scaled to full-length episodes."""
     if not seeds or not seeds.get("steps_per_episode"):
         return None
-    forms = ("together_warm_s", "together_map_warm_s", "per_seed_warm_s")
+    forms = ("together_warm_s", "together_map_warm_s", "together_matmul_warm_s", "per_seed_warm_s")
     warm = min(seeds[k] for k in forms if k in seeds)
     return PERIODIC_EVALS * warm * EPISODE_STEPS / seeds["steps_per_episode"]
 

@@ -4,9 +4,10 @@ another (the reference, in the same process).
 Loads a trained run (its latest checkpoint and saved config), then evaluates all its seeds on
 the same episodes three times: with ``evaluate.evaluate`` per seed (one compiled rollout of
 ``--episodes`` environments, called once per seed) and with ``evaluate.evaluate_seeds`` (one
-compiled rollout of ``n_seeds x --episodes`` environments) in both of its forms: the seeds'
-policies vmapped (``together``) and one after another on the one batch of environments
-(``together_map``, ``--seed-batching map``: plain convolutions instead of grouped ones).
+compiled rollout of ``n_seeds x --episodes`` environments) in each of its forms: the seeds'
+policies vmapped (``together``), one after another on the one batch of environments
+(``together_map``, ``--seed-batching map``: plain convolutions instead of grouped ones) and
+vmapped with their image convolutions as batched matmuls (``together_matmul``).
 Reports the compile time and the warm wall time of each, their ratios, and each seed's success
 rate every way (they must agree).
 
@@ -94,7 +95,11 @@ def main() -> None:
     write()
     print(f"seeds one after another: {res['per_seed_warm_s']:.1f} s warm", flush=True)
 
-    for form, name in (("vmap", "together"), ("map", "together_map")):
+    for form, name in (
+        ("vmap", "together"),
+        ("map", "together_map"),
+        ("matmul", "together_matmul"),
+    ):
         fn = ev.compile_seed_rollout(pipeline, pcfg, t, n_seeds, form)
 
         def together(fn=fn, form=form):
