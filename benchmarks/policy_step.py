@@ -56,7 +56,7 @@ import policies  # noqa: E402
 from benchmarks._flops import FlopCount, matmul_flops  # noqa: E402
 from benchmarks._harness import parse_batches, print_table, time_fn, write_json  # noqa: E402
 from policies import base  # noqa: E402
-from policies.encoders import convolutions_as_matmuls  # noqa: E402
+from policies.encoders import traced_as_matmuls  # noqa: E402
 
 #: LeRobot 0.6.1's ACT on one H100 (eager): ms per training step and per inferred chunk, by batch.
 LEROBOT_H100_ACT = {"train_ms": {8: 45.8, 64: 75.6}, "infer_ms": {8: 12.5}}
@@ -172,11 +172,7 @@ def _train_program(
     if seed_batching == "map":
         seeded = lambda *args: jax.lax.map(lambda a: step(*a), args)
     elif seed_batching == "matmul":
-
-        def seeded(*args):
-            with convolutions_as_matmuls():
-                return jax.vmap(step)(*args)
-
+        seeded = traced_as_matmuls(jax.vmap(step))
     else:
         seeded = jax.vmap(step)
     jstep = jax.jit(seeded, donate_argnums=(0, 1, 2))

@@ -57,6 +57,17 @@ def convolutions_as_matmuls(on: bool = True) -> Iterator[None]:
         _AS_MATMULS.reset(token)
 
 
+def traced_as_matmuls(fn):
+    """``fn`` traced inside :func:`convolutions_as_matmuls` (jit the result: the form is fixed
+    when it is traced)."""
+
+    def wrapped(*args, **kwargs):
+        with convolutions_as_matmuls():
+            return fn(*args, **kwargs)
+
+    return wrapped
+
+
 def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0) -> jax.Array:
     """NHWC x HWIO convolution, symmetric zero padding, as PyTorch's ``conv2d`` (cross-
     correlation): XLA's convolution, or inside :func:`convolutions_as_matmuls` the k x k

@@ -494,14 +494,9 @@ def compile_seed_rollout(pipeline, cfg, n_steps: int, n_seeds: int, seed_batchin
         return jax.jit(make_rollout(pipeline, cfg, n_steps, n_seeds=n_seeds), static_argnums=0)
     fn = seed_rollout(make_rollout(pipeline, cfg, n_steps))
     if seed_batching == "matmul":
-        from policies.encoders import convolutions_as_matmuls
+        from policies.encoders import traced_as_matmuls
 
-        vmapped = fn
-
-        def fn(*args):
-            with convolutions_as_matmuls():
-                return vmapped(*args)
-
+        fn = traced_as_matmuls(fn)
     return jax.jit(fn, static_argnums=0)
 
 

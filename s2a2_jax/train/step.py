@@ -27,7 +27,7 @@ import numpy as np
 import optax
 from flax import nnx, struct
 
-from policies.encoders import convolutions_as_matmuls
+from policies.encoders import traced_as_matmuls
 from s2a2_jax import vocab
 
 
@@ -356,14 +356,14 @@ def make_multi_seed_step(
             b = squeeze(batch) if per_seed_batch else batch
             out = one(squeeze(state), squeeze(opt_state), b, keys[0])
             return jax.tree.map(lambda x: x[None], out)
+        vmapped = jax.vmap(one, in_axes=(0, 0, batch_axis, 0))
         if seed_batching == "matmul":
-            with convolutions_as_matmuls():
-                return jax.vmap(one, in_axes=(0, 0, batch_axis, 0))(state, opt_state, batch, keys)
+            return traced_as_matmuls(vmapped)(state, opt_state, batch, keys)
         if seed_batching == "map":
             if per_seed_batch:
                 return jax.lax.map(lambda a: one(*a), (state, opt_state, batch, keys))
             return jax.lax.map(lambda a: one(a[0], a[1], batch, a[2]), (state, opt_state, keys))
-        return jax.vmap(one, in_axes=(0, 0, batch_axis, 0))(state, opt_state, batch, keys)
+        return vmapped(state, opt_state, batch, keys)
 
     return multi
 
