@@ -32,7 +32,14 @@ import numpy as np
 from flax import nnx
 
 from policies.base import OPTIMIZER_PRESETS, OptimizerPreset, PolicyConfig, state_vector
-from policies.encoders import NORMS, GroupNorm, KeypointEncoder, as_images, modality_channels
+from policies.encoders import (
+    NORMS,
+    GroupNorm,
+    KeypointEncoder,
+    as_images,
+    conv1d,
+    modality_channels,
+)
 from policies.layers import Linear, init_uniform
 from s2a2_jax.vocab import check_choice, unknown
 
@@ -195,25 +202,11 @@ class Conv1d(nnx.Module):
 
     def __call__(self, x):
         k = self.kernel.shape[0]
+        x, kernel = x.astype(self.dtype), self.kernel[...].astype(self.dtype)
         if self.transpose:  # torch ConvTranspose1d(stride, padding): lhs-dilated convolution
-            p = k - 1 - self.padding
-            y = jax.lax.conv_general_dilated(
-                x.astype(self.dtype),
-                self.kernel[...].astype(self.dtype),
-                window_strides=(1,),
-                padding=((p, p),),
-                lhs_dilation=(self.stride,),
-                dimension_numbers=("NWC", "WIO", "NWC"),
-            )
+            y = conv1d(x, kernel, 1, k - 1 - self.padding, lhs_dilation=self.stride)
         else:
-            p = self.padding
-            y = jax.lax.conv_general_dilated(
-                x.astype(self.dtype),
-                self.kernel[...].astype(self.dtype),
-                window_strides=(self.stride,),
-                padding=((p, p),),
-                dimension_numbers=("NWC", "WIO", "NWC"),
-            )
+            y = conv1d(x, kernel, self.stride, self.padding)
         return y + self.bias[...].astype(self.dtype)
 
 

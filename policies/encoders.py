@@ -12,8 +12,9 @@ parameters. Norm types (``norm=``):
   ``nnx.BatchStat`` with momentum 0.1 as torch does).
 * ``"group"``: GroupNorm with ``channels // 16`` groups (LeRobot's Diffusion replacement for BN).
 
-Every 2-D convolution goes through :func:`conv2d`: XLA's convolution, or, inside
-:func:`convolutions_as_matmuls`, the same product computed as image patches times the flattened
+Every convolution of the policies goes through :func:`conv2d` (the image encoders, pi0's patch
+embedding) or :func:`conv1d` (Diffusion Policy's 1-D U-Net): XLA's convolution, or, inside
+:func:`convolutions_as_matmuls`, the same product computed as patches times the flattened
 kernel. The second is for a program vmapped over seeds with a kernel each: there XLA's
 convolution becomes one grouped convolution of the seeds, the matmul form a batched matmul.
 """
@@ -102,6 +103,48 @@ def conv2d(x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0) -
     ]
     patches = views[0] if len(views) == 1 else jnp.concatenate(views, axis=-1)
     return patches @ kernel.reshape(k * k * c_in, c_out)
+
+
+def conv1d(
+    x: jax.Array, kernel: jax.Array, stride: int = 1, padding: int = 0, lhs_dilation: int = 1
+) -> jax.Array:
+    """NWC x WIO 1-D convolution (cross-correlation), symmetric zero padding, the input dilated
+    by ``lhs_dilation`` (``lhs_dilation - 1`` zeros between its steps: a transposed convolution):
+    XLA's convolution, or inside :func:`convolutions_as_matmuls` the k shifted (strided) views of
+    the dilated, padded sequence concatenated on the channel axis, times the kernel reshaped to
+    ``(k * c_in, c_out)``, as :func:`conv2d` does.
+
+    Args:
+        x: (B, T, c_in).
+        kernel: (k, c_in, c_out).
+        stride, padding, lhs_dilation: as ``jax.lax.conv_general_dilated``'s (one axis).
+
+    Returns:
+        (B, ((T - 1) * lhs_dilation + 1 + 2 padding - k) // stride + 1, c_out).
+    """
+    if not _AS_MATMULS.get():
+        return jax.lax.conv_general_dilated(
+            x,
+            kernel,
+            window_strides=(stride,),
+            padding=((padding, padding),),
+            lhs_dilation=(lhs_dilation,),
+            dimension_numbers=("NWC", "WIO", "NWC"),
+        )
+    k, c_in, c_out = kernel.shape
+    if lhs_dilation > 1:
+        t = x.shape[1]
+        x = (
+            jnp.zeros((x.shape[0], (t - 1) * lhs_dilation + 1, c_in), x.dtype)
+            .at[:, ::lhs_dilation]
+            .set(x)
+        )
+    if padding:
+        x = jnp.pad(x, ((0, 0), (padding, padding), (0, 0)))
+    n = (x.shape[1] - k) // stride + 1
+    views = [x[:, i : i + stride * (n - 1) + 1 : stride, :] for i in range(k)]
+    patches = views[0] if k == 1 else jnp.concatenate(views, axis=-1)
+    return patches @ kernel.reshape(k * c_in, c_out)
 
 
 def _kaiming_fan_out(key, shape):

@@ -201,3 +201,80 @@ def test_keypoint_encoder_resizes_then_encodes():
     want = jax.nn.relu(enc.out(kp.reshape(2, -1)))
     np.testing.assert_allclose(out, np.asarray(want), atol=1e-6)
     np.testing.assert_allclose(np.asarray(enc(big)), out, atol=1e-6)  # already at resize_hw
+
+
+def _conv1d_oracle(x, w, stride, padding, dilation):
+    """The definition, in numpy loops: dilate the input, pad it, correlate with the kernel."""
+    b, t, c_in = x.shape
+    k, _, c_out = w.shape
+    xd = np.zeros((b, (t - 1) * dilation + 1, c_in), x.dtype)
+    xd[:, ::dilation] = x
+    xp = np.pad(xd, ((0, 0), (padding, padding), (0, 0)))
+    n = (xp.shape[1] - k) // stride + 1
+    out = np.zeros((b, n, c_out))
+    for i in range(n):
+        window = xp[:, i * stride : i * stride + k, :]  # (b, k, c_in)
+        out[:, i] = np.einsum("bkc,kcd->bd", window, w)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("k", "stride", "padding", "dilation"), [(5, 1, 2, 1), (3, 2, 1, 1), (4, 1, 2, 2), (1, 1, 0, 1)]
+)
+def test_conv1d_both_forms_match_the_definition(k, stride, padding, dilation):
+    rng = np.random.default_rng(k + stride + dilation)
+    x = rng.normal(size=(2, 9, 3)).astype(np.float32)
+    w = rng.normal(size=(k, 3, 4)).astype(np.float32)
+    ref = _conv1d_oracle(x, w, stride, padding, dilation)
+    conv = jax.jit(lambda x, w: E.conv1d(x, w, stride, padding, dilation))
+    np.testing.assert_allclose(conv(x, w), ref, atol=1e-5)
+    lowered = jax.jit(E.traced_as_matmuls(lambda x, w: E.conv1d(x, w, stride, padding, dilation)))
+    lowered = lowered.lower(x, w)
+    assert "convolution" not in lowered.as_text()
+    np.testing.assert_allclose(lowered.compile()(x, w), ref, atol=1e-5)
+
+
+def _two_seeds(make, *inputs):
+    """``make(rngs)``'s module of two seeds applied to ``inputs``, vmapped over the seeds,
+    lowered plainly and under ``convolutions_as_matmuls``: ``(plain, matmuls, params)``."""
+    graph = {}
+
+    def init(key):
+        graph["def"], params = nnx.split(make(nnx.Rngs(key)))
+        return params
+
+    params = jax.vmap(init)(jax.random.split(jax.random.key(0), 2))
+    one = lambda p: nnx.merge(graph["def"], p)(*inputs)
+    plain = jax.jit(jax.vmap(one)).lower(params)
+    matmuls = jax.jit(E.traced_as_matmuls(jax.vmap(one))).lower(params)
+    return plain, matmuls, params
+
+
+@pytest.mark.parametrize("module", ["unet1d", "vit"])
+def test_diffusion_unet_and_pi0_vit_of_two_seeds_have_no_convolution_under_matmuls(module):
+    """Diffusion Policy's 1-D U-Net (strided and transposed convolutions) and pi0's patch
+    embedding, vmapped over two seeds' parameters as the trainer vmaps its seeds: convolutions
+    (grouped, ``feature_group_count = 2``, in the U-Net) in the plain form, none under
+    ``convolutions_as_matmuls`` (the trainer's default), the same outputs."""
+    rng = np.random.default_rng(3)
+    if module == "unet1d":
+        from policies.diffusion import UNet1d
+
+        make = lambda rngs: UNet1d(2, 6, (8, 16), 5, 4, 8, True, rngs=rngs, dtype=jnp.float32)
+        inputs = (rng.normal(size=(3, 8, 2)), np.array([1, 5, 9]), rng.normal(size=(3, 6)))
+    else:
+        from policies.pi0_blocks import ViT
+
+        make = lambda rngs: ViT((8, 12), 4, 16, 1, 32, 2, dtype=jnp.float32, remat=False, rngs=rngs)
+        inputs = (rng.uniform(size=(2, 8, 12, 3)),)
+    inputs = tuple(
+        jnp.asarray(x, jnp.int32 if x.dtype.kind == "i" else jnp.float32) for x in inputs
+    )
+    plain, matmuls, params = _two_seeds(make, *inputs)
+    assert "convolution" in plain.as_text()
+    if module == "unet1d":  # per-seed activations: grouped (the ViT's shared input: not)
+        assert "feature_group_count = 2" in plain.as_text()
+    assert "convolution" not in matmuls.as_text()
+    out_p, out_m = plain.compile()(params), matmuls.compile()(params)
+    assert not np.allclose(out_p[0], out_p[1])  # two distinct seeds
+    np.testing.assert_allclose(out_m, out_p, rtol=1e-4, atol=1e-5)
