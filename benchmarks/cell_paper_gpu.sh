@@ -10,7 +10,8 @@
 # train: $STEPS (default 1500) steps of the paper's training run (batch 8 per seed, 3 vmapped
 #   seeds, the paper's step count replaced by $STEPS only) once per variant of $VARIANTS
 #   (``--sampler``: host threads or the device-resident dataset; _bf16: bf16 compute; _flat:
-#   the flat optimizer; _map / _matmul: ``--seed-batching map`` / ``matmul``), each with the GPU's
+#   the flat optimizer; _vmap / _map / _matmul: ``--seed-batching vmap`` / ``map`` / ``matmul``,
+#   the default being train.py's, matmul), each with the GPU's
 #   utilization sampled by nvidia-smi every 200 ms; the steps/s of its log intervals after the
 #   first (which holds the compile) give the time the paper's step count would take.
 # eval: the first variant's run evaluated as the paper does (100 episodes x 3 seeds of up to 700
@@ -54,10 +55,12 @@ for stage in $stages; do
     train)
       for v in $variants; do
         # A variant is a sampler, then optional _bf16 (--model.dtype bfloat16), _flat
-        # (--flat-optimizer) and _map (--seed-batching map): device, host, device_bf16_flat_map, ...
+        # (--flat-optimizer) and _vmap/_map/_matmul (--seed-batching): device, host,
+        # device_bf16_flat_map, device_vmap, ...
         s="${v%%_*}" extra=()
         [[ "$v" == *_bf16* ]] && extra+=(--model.dtype bfloat16)
         [[ "$v" == *_flat* ]] && extra+=(--flat-optimizer)
+        [[ "$v" == *_vmap* ]] && extra+=(--seed-batching vmap)
         [[ "$v" == *_map* ]] && extra+=(--seed-batching map)
         [[ "$v" == *_matmul* ]] && extra+=(--seed-batching matmul)
         name="${task}_${policy}_${cond}_${v}"

@@ -14,9 +14,11 @@
 #            vector (--flat-optimizer), traced; XLA's command buffers (CUDA graphs) off
 #            (PROFILE_PRESET=tiny runs the same on a CPU, to check the script)
 #   seeds:   ACT's paper-preset step of the cell, 3 seeds of batch 8 (s2a2), vmapped, mapped and
-#            vmapped with matmul convolutions (--seed-batching vmap,map,matmul: grouped
-#            convolutions against plain ones against batched matmuls) in one process per
-#            dtype of PROFILE_DTYPES, each row traced and its ops ranked, in OUTDIR/seeds_<dtype>/
+#            vmapped with matmul convolutions (--seed-batching: grouped convolutions against
+#            plain ones against batched matmuls), the forms of SEED_FORMS (default "vmap map
+#            matmul") for each dtype of PROFILE_DTYPES, each in its own process, traced and its
+#            ops ranked, in OUTDIR/seeds_<dtype>_<form>/ (one already there is skipped: with a
+#            folder kept on the machine a later call continues; about 9 minutes per dtype on an H200)
 #   policies: the policies of POLICIES (required, e.g. POLICIES=vqbet; one per call) at the paper
 #            preset, each condition of CONDITIONS (default "s2a2 baseline") in its own process,
 #            fp32/TF32 and bf16, training at batch 32 and inference at batch 8, in
@@ -81,12 +83,17 @@ if [[ $part == stepgaps ]]; then
     run 170 "${step[@]}"
 fi
 if [[ $part == seeds ]]; then
+  # One process per form: on an H200 the three programs compile in 56 (vmap), 174 (map) and
+  # 216 s (matmul), so one process of all three outlived its limit.
   for dt in ${PROFILE_DTYPES:-float32 bfloat16}; do
-    S2A2_BENCH_DIR="$out/seeds_$dt" run 280 benchmarks/policy_step.py \
-      --preset "${PROFILE_PRESET:-paper}" --policies act --conditions s2a2 --batch 8 --n-seeds 3 \
-      --seed-batching vmap,map,matmul --dtype "$dt" --skip-infer --n-repeat 10 \
-      --trace-dir "$out/seeds_$dt/traces"
-    ranked "$out/seeds_$dt"
+    for sb in ${SEED_FORMS:-vmap map matmul}; do
+      [[ -f "$out/seeds_${dt}_$sb/policy_step.json" ]] && { echo "seeds_${dt}_$sb: done"; continue; }
+      S2A2_BENCH_DIR="$out/seeds_${dt}_$sb" run 300 benchmarks/policy_step.py \
+        --preset "${PROFILE_PRESET:-paper}" --policies act --conditions s2a2 --batch 8 --n-seeds 3 \
+        --seed-batching "$sb" --dtype "$dt" --skip-infer --n-repeat 10 \
+        --trace-dir "$out/seeds_${dt}_$sb/traces"
+      ranked "$out/seeds_${dt}_$sb"
+    done
   done
 fi
 if [[ $part == policies ]]; then

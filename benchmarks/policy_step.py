@@ -57,6 +57,7 @@ from benchmarks._flops import FlopCount, matmul_flops  # noqa: E402
 from benchmarks._harness import parse_batches, print_table, time_fn, write_json  # noqa: E402
 from policies import base  # noqa: E402
 from policies.encoders import traced_as_matmuls  # noqa: E402
+from s2a2_jax import vocab  # noqa: E402
 
 #: LeRobot 0.6.1's ACT on one H100 (eager): ms per training step and per inferred chunk, by batch.
 LEROBOT_H100_ACT = {"train_ms": {8: 45.8, 64: 75.6}, "infer_ms": {8: 12.5}}
@@ -129,7 +130,12 @@ def device_memory_limit() -> int | None:
 
 
 def _train_program(
-    cfg, batch_size, flat_optimizer=False, n_seeds=1, abstract=False, seed_batching="vmap"
+    cfg,
+    batch_size,
+    flat_optimizer=False,
+    n_seeds=1,
+    abstract=False,
+    seed_batching=vocab.DEFAULT_SEED_BATCHING,
 ):
     """The jitted training step and its arguments: ``(jstep, args, batch, key, init)``.
 
@@ -187,7 +193,7 @@ def bench_train(
     trace_dir=None,
     flat_optimizer=False,
     n_seeds=1,
-    seed_batching="vmap",
+    seed_batching=vocab.DEFAULT_SEED_BATCHING,
     compile_only=False,
 ):
     """Times one training step; ``n_seeds`` > 1: the step of that many seeds vmapped over a
@@ -329,11 +335,12 @@ def main(argv=None):
     )
     p.add_argument(
         "--seed-batching",
-        default="vmap",
-        help="with --n-seeds > 1, comma list of how the seeds are batched, each a row: vmap "
+        default=vocab.DEFAULT_SEED_BATCHING,
+        help=f"with --n-seeds > 1, comma list of how the seeds are batched, each a row: vmap "
         "(one vectorized program: a convolution with a kernel per seed becomes a grouped one), "
         "map (the seeds one after another, plain convolutions) or matmul (vmapped, the image "
-        "convolutions as patches times kernel: batched matmuls)",
+        "convolutions as patches times kernel: batched matmuls); default "
+        f"{vocab.DEFAULT_SEED_BATCHING}, the trainer's",
     )
     p.add_argument(
         "--compile-only",
@@ -358,9 +365,12 @@ def main(argv=None):
     if a.n_seeds < 1:
         p.error(f"--n-seeds must be an integer >= 1, got {a.n_seeds}")
     seed_batchings = [x for x in a.seed_batching.split(",") if x]
-    bad = [x for x in seed_batchings if x not in ("vmap", "map", "matmul")]
+    bad = [x for x in seed_batchings if x not in vocab.SEED_BATCHING]
     if bad or not seed_batchings:
-        p.error(f"--seed-batching takes a comma list of vmap, map, matmul; got {a.seed_batching!r}")
+        p.error(
+            f"--seed-batching takes a comma list of {', '.join(vocab.SEED_BATCHING)}; "
+            f"got {a.seed_batching!r}"
+        )
     if a.n_seeds == 1:
         seed_batchings = ["vmap"]
     if a.compile_only:

@@ -311,12 +311,13 @@ class RunConfig:
     the dataset takes at most half of its memory, else host; host on a CPU)."""
     seed_batching: Annotated[
         vocab.SeedBatching, choice_arg("seed_batching", vocab.SEED_BATCHING)
-    ] = "vmap"
+    ] = vocab.DEFAULT_SEED_BATCHING
     """How the seeds of a step (and of the periodic evaluation's one rollout) are batched: vmap
     (one vectorized program; a convolution whose kernel differs per seed becomes a grouped
     convolution), map (the seeds one after another in the same program, with plain
-    convolutions) or matmul (vmapped, every image convolution as patches times kernel: a matmul
-    batched over the seeds). The same updates to float32 rounding; a run resumes under any."""
+    convolutions) or matmul (vmapped, every convolution as patches times kernel: a matmul
+    batched over the seeds; the default, the fastest measured on a GPU: docs/performance.md).
+    The same updates to float32 rounding; a run resumes under any."""
     video_episodes: Annotated[int | None, _flag("video_episodes", "INT")] = None
     """Evaluation episodes written to the run's video (0 to skip)."""
     export_dir: str = ""

@@ -484,7 +484,9 @@ def seed_rollout(rollout):
     return fn
 
 
-def compile_seed_rollout(pipeline, cfg, n_steps: int, n_seeds: int, seed_batching: str = "vmap"):
+def compile_seed_rollout(
+    pipeline, cfg, n_steps: int, n_seeds: int, seed_batching: str = vocab.DEFAULT_SEED_BATCHING
+):
     """The jitted rollout of ``n_seeds`` seeds on the same episodes for :func:`evaluate_seeds`'
     ``compiled``: ``(graphdef, params, rest, keys) -> outputs (S, N, ...)``, the seeds'
     policies vmapped (:func:`seed_rollout`), one after another (``map``) or vmapped with their
@@ -510,7 +512,7 @@ def evaluate_seeds(
     compiled=None,
     vmapped: bool | None = None,
     on_episodes=None,
-    seed_batching: str = "vmap",
+    seed_batching: str = vocab.DEFAULT_SEED_BATCHING,
 ) -> list[EvalResult]:
     """:func:`evaluate` for several seeds of one policy on the same ``n_episodes`` episodes.
 

@@ -60,10 +60,14 @@ SeedBatching = Literal["vmap", "map", "matmul"]
 #: How the seeds of one policy share a program (a training step, an evaluation rollout):
 #: ``vmap`` (one vectorized program: a convolution whose kernel differs per seed becomes one
 #: grouped convolution of S groups), ``map`` (``lax.map``: the seeds one after another in the
-#: same program, each with plain convolutions) or ``matmul`` (vmapped, every 2-D convolution
-#: computed as image patches times its kernel: a matmul batched over the seeds,
-#: ``policies.encoders.conv2d``). The same results to float32 rounding.
+#: same program, each with plain convolutions) or ``matmul`` (vmapped, every convolution of the
+#: policies computed as patches times its kernel: a matmul batched over the seeds,
+#: ``policies.encoders.conv2d`` / ``conv1d``). The same results to float32 rounding.
 SEED_BATCHING: tuple[str, ...] = get_args(SeedBatching)
+#: The default: ``matmul``, the fastest on a GPU (ACT's paper-preset step of 3 seeds of batch 8
+#: on an H200, fp32: 54.5 ms against 116.2 vmapped and 98.9 mapped; on the 2-core CPU, tiny
+#: preset: 49.3 against 51.5 and 73.2 ms; ``docs/performance.md``).
+DEFAULT_SEED_BATCHING: SeedBatching = "matmul"
 
 
 def closest(value: Any, valid: Iterable[Any]) -> str | None:

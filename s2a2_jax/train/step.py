@@ -319,7 +319,11 @@ def check_seed_batching(seed_batching: str) -> str:
 
 
 def make_multi_seed_step(
-    one: Callable, *, n_seeds: int, per_seed_batch: bool, seed_batching: str = "vmap"
+    one: Callable,
+    *,
+    n_seeds: int,
+    per_seed_batch: bool,
+    seed_batching: str = vocab.DEFAULT_SEED_BATCHING,
 ) -> Callable:
     """The step of ``n_seeds`` seeds at once, ``(state, opt_state, batch, train_keys) ->
     (state, opt_state, metrics)``, every argument and result with a leading seed axis ``(S,)``
@@ -339,7 +343,7 @@ def make_multi_seed_step(
             libraries run far slower than S plain ones; ``map`` steps the seeds one after
             another with plain convolutions, at the cost of the parallelism across seeds of
             the matmuls and elementwise work; ``matmul`` keeps the ``vmap`` and computes every
-            2-D convolution of the policies' encoders as image patches times kernel
+            convolution of the policies (2-D and 1-D) as patches times kernel
             (``policies.encoders.convolutions_as_matmuls``): one matmul batched over the
             seeds, for more memory traffic (the patches are k x k copies of the image).
 

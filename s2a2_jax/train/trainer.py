@@ -47,6 +47,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from s2a2_jax import vocab
 from s2a2_jax.train.loop import FitLoop, TrainResult
 from s2a2_jax.train.mesh import (
     batch_sharding,
@@ -108,7 +109,8 @@ class Trainer(FitLoop):
             resumes only with the setting it was saved with (stored in the checkpoint).
         seed_batching: how the seeds of a step are batched, ``vmap``, ``map`` or ``matmul``
             (``step.SEED_BATCHING``; see ``step.make_multi_seed_step``): the same updates to
-            float32 rounding, so a run resumes under any.
+            float32 rounding, so a run resumes under any. Default ``matmul``
+            (``vocab.DEFAULT_SEED_BATCHING``), the fastest measured on a GPU.
         lr_scale: multiplier on the preset's learning rates.
         grad_clip_norm: override of the preset's clip (``-1``: the preset's; None: off).
         phases: override of the config's phases (see ``step.phases_of``).
@@ -142,7 +144,7 @@ class Trainer(FitLoop):
         devices: Sequence[jax.Device] | None = None,
         shard_params: bool = False,
         flat_optimizer: bool = False,
-        seed_batching: str = "vmap",
+        seed_batching: str = vocab.DEFAULT_SEED_BATCHING,
         lr_scale: float = 1.0,
         grad_clip_norm: float | None = -1.0,
         phases: Sequence[Any] | None = None,

@@ -186,16 +186,19 @@ def test_flat_optimizer_makes_the_same_updates_and_resumes_only_as_saved(tmp_pat
 
 
 @pytest.mark.filterwarnings("ignore:resuming a run planned")
-def test_seed_batching_map_trains_the_vmapped_parameters_and_resumes_either(tmp_path):
+def test_seed_batching_forms_train_the_same_parameters_and_resume_across(tmp_path):
     """Seeds stepped one after another (``map``) train what the vmapped step trains (per-seed
-    batches, both phases); a checkpoint of one form resumes under the other."""
+    batches, both phases); a checkpoint of one form resumes under another (the default,
+    ``matmul``)."""
     cfg = tiny_config(two_phase=True)
     data = [jax.tree.map(lambda x: np.stack([x, x[::-1]]), b) for b in make_batches(cfg, 4)]
     kw = dict(seeds=(0, 1), batch_per_seed=True, **QUIET)
-    vm = Trainer(cfg, **kw).fit(data, 4)
+    vm = Trainer(cfg, seed_batching="vmap", **kw).fit(data, 4)
     mapped = Trainer(cfg, run_dir=tmp_path, seed_batching="map", checkpoint_every=2, **kw)
     mapped = mapped.fit(data[:2], 2)
-    resumed = Trainer(cfg, run_dir=tmp_path, **kw).fit(data, 4, resume=True)
+    default = Trainer(cfg, run_dir=tmp_path, **kw)
+    assert default.seed_batching == "matmul"
+    resumed = default.fit(data, 4, resume=True)
     assert resumed.step == 4
     assert_trees_close(resumed.state.params, vm.state.params, atol=1e-6)
     with pytest.raises(ValueError, match="unknown seed_batching 'scan'"):
