@@ -102,4 +102,7 @@ for stage in $stages; do
     *) echo "unknown stage $stage (collect, train, eval, evalseeds)"; exit 2 ;;
   esac
 done
+# SAVE_COMPILATION_CACHE=1: the compilation cache packed into OUTDIR (two parts of 15 MiB at
+# most, benchmarks/compile_cache.py), to carry as ./.xla_cache to the next machine.
+[[ -n ${SAVE_COMPILATION_CACHE:-} ]] && python3 benchmarks/compile_cache.py save "$out"
 ls "$work"

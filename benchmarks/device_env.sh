@@ -12,6 +12,14 @@ if [[ -d .whl ]]; then
   export PYTHONPATH=/tmp/site:$PWD
 fi
 export PYTHONUNBUFFERED=1 S2A2_COMPILATION_CACHE="${S2A2_COMPILATION_CACHE:-/tmp/s2a2_jax_cache}"
+# A compilation cache carried from an earlier machine (./.xla_cache/xla_cache.tgz.NN, written
+# there by `python3 benchmarks/compile_cache.py save OUTDIR`, e.g. SAVE_COMPILATION_CACHE=1 with
+# cell_paper_gpu.sh) is unpacked into the cache once per machine.
+if compgen -G ".xla_cache/xla_cache.tgz.*" > /dev/null \
+    && [[ ! -f "$S2A2_COMPILATION_CACHE/.s2a2_restored" ]]; then
+  python3 benchmarks/compile_cache.py restore .xla_cache --cache "$S2A2_COMPILATION_CACHE" \
+    && touch "$S2A2_COMPILATION_CACHE/.s2a2_restored"
+fi
 
 # For the scripts that run several cells side by side: `split_conditions AFTER WORDS...` puts
 # the words before "--" into the array CONDS and those after it into PROBE_ARGS, and refuses an
