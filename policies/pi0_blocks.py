@@ -378,10 +378,11 @@ class ViT(nnx.Module):
     def __call__(self, images, train: bool = False):
         """(B, H, W, 3) in [0, 1] -> (B, n_patches, width) tokens (remat only if ``train``)."""
         pe, p = self.patch_embed, self.patch_embed.kernel.shape[0]
-        x = (images * 2.0 - 1.0).astype(pe.dtype)
+        dt = pe.dtype or images.dtype
         # nnx.Conv's parameters and sums, through conv2d (a matmul of the patches under
         # encoders.convolutions_as_matmuls).
-        x = conv2d(x, pe.kernel[...].astype(pe.dtype), stride=p) + pe.bias[...].astype(pe.dtype)
+        x = conv2d((images * 2.0 - 1.0).astype(dt), pe.kernel[...].astype(dt), stride=p)
+        x = x + pe.bias[...].astype(dt)
         x = x.reshape(x.shape[0], -1, x.shape[-1])
         x = x + self.pos_embed[...].astype(x.dtype)
         x, _ = self.blocks.scan(lambda blk, h, _: (blk(h), None), x, remat=self.remat and train)
