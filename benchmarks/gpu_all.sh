@@ -2,7 +2,7 @@
 # Every GPU benchmark figure, on the offline GPU machine (see README.md here), in parts that
 # each fit one 10-minute device call.
 # Usage there (with .whl carried):
-#   bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile|stepgaps|seeds|policies|pi0]
+#   bash benchmarks/gpu_all.sh OUTDIR [open|export|speed|all|profile|stepgaps|seeds|convmm|policies|pi0]
 #   open:  expert success, collection, policy steps and export latency
 #   export: select_action latency of the exported torch programs
 #   speed: renderer, front-end, cameras and env throughput
@@ -19,6 +19,10 @@
 #            matmul") for each dtype of PROFILE_DTYPES, each in its own process, traced and its
 #            ops ranked, in OUTDIR/seeds_<dtype>_<form>/ (one already there is skipped: with a
 #            folder kept on the machine a later call continues; about 9 minutes per dtype on an H200)
+#   convmm:  one seed of ACT at the paper preset (training at batch 64, inference at batch 8)
+#            with XLA's convolutions and with every convolution as patches x kernel
+#            (--conv-matmul), per dtype of PROFILE_DTYPES, each in its own process, in
+#            OUTDIR/convmm_<dtype>_<plain|conv_matmul>/ (one already there is skipped)
 #   policies: the policies of POLICIES (required, e.g. POLICIES=vqbet; one per call) at the paper
 #            preset, each condition of CONDITIONS (default "s2a2 baseline") in its own process,
 #            fp32/TF32 and bf16, training at batch 32 and inference at batch 8, in
@@ -93,6 +97,19 @@ if [[ $part == seeds ]]; then
         --seed-batching "$sb" --dtype "$dt" --skip-infer --n-repeat 10 \
         --trace-dir "$out/seeds_${dt}_$sb/traces"
       ranked "$out/seeds_${dt}_$sb"
+    done
+  done
+fi
+if [[ $part == convmm ]]; then
+  # One seed: ACT's paper-preset step at batch 64 and inference at batch 8, XLA's convolutions
+  # against the matmul form (--conv-matmul), one process per (dtype, form) of PROFILE_DTYPES.
+  for dt in ${PROFILE_DTYPES:-float32 bfloat16}; do
+    for form in plain conv_matmul; do
+      d="$out/convmm_${dt}_$form"
+      [[ -f "$d/policy_step.json" ]] && { echo "convmm_${dt}_$form: done"; continue; }
+      extra=(); [[ $form == conv_matmul ]] && extra=(--conv-matmul)
+      S2A2_BENCH_DIR="$d" run 240 benchmarks/policy_step.py --preset paper --policies act \
+        --conditions s2a2 --batch 64 --infer-batch 8 --dtype "$dt" --n-repeat 10 "${extra[@]}"
     done
   done
 fi

@@ -56,7 +56,7 @@ import policies  # noqa: E402
 from benchmarks._flops import FlopCount, matmul_flops  # noqa: E402
 from benchmarks._harness import parse_batches, print_table, time_fn, write_json  # noqa: E402
 from policies import base  # noqa: E402
-from policies.encoders import traced_as_matmuls  # noqa: E402
+from policies.encoders import convolutions_as_matmuls, traced_as_matmuls  # noqa: E402
 from s2a2_jax import vocab  # noqa: E402
 
 #: LeRobot 0.6.1's ACT on one H100 (eager): ms per training step and per inferred chunk, by batch.
@@ -361,7 +361,16 @@ def main(argv=None):
         "TRACE_DIR/<policy>_<condition>_<dtype>_b<batch> (rank its ops with "
         "python -m benchmarks.trace_ops DIR --calls 3)",
     )
+    p.add_argument(
+        "--conv-matmul",
+        action="store_true",
+        help="one seed: every convolution as patches times kernel "
+        "(encoders.convolutions_as_matmuls), training and inference; rows 'train/conv_matmul', "
+        "'infer/conv_matmul' (for several seeds: --seed-batching matmul)",
+    )
     a = p.parse_args(argv)
+    if a.conv_matmul and a.n_seeds > 1:
+        p.error("--conv-matmul is for one seed; with --n-seeds > 1 use --seed-batching matmul")
     if a.n_seeds < 1:
         p.error(f"--n-seeds must be an integer >= 1, got {a.n_seeds}")
     seed_batchings = [x for x in a.seed_batching.split(",") if x]
@@ -394,6 +403,7 @@ def main(argv=None):
         "compile_only": a.compile_only,
         "n_seeds": a.n_seeds,
         "seed_batching": seed_batchings,
+        "conv_matmul": a.conv_matmul,
         "results": results,
     }
     if a.count_only:
@@ -455,15 +465,26 @@ def main(argv=None):
                     if a.n_seeds > 1:
                         key["seed_batching"] = sb
                         what = f"train/{sb}"
+                    elif a.conv_matmul:
+                        key["conv"] = "matmul"
+                        what = "train/conv_matmul"
                     print(f"{name} {cond} {dtype} {what} batch {b}: compiling...", flush=True)
                     try:
                         tdir = None
                         if a.trace_dir:
-                            tag = f"_{sb}" if a.n_seeds > 1 else ""
+                            tag = f"_{sb}" if a.n_seeds > 1 else "_conv_matmul" * a.conv_matmul
                             tdir = os.path.join(a.trace_dir, f"{name}_{cond}_{dtype}_b{b}{tag}")
-                        t, flops, n_params, mem, count = bench_train(
-                            cfg, b, n_repeat, tdir, a.flat_optimizer, a.n_seeds, sb, a.compile_only
-                        )
+                        with convolutions_as_matmuls(a.conv_matmul):  # traced in there
+                            t, flops, n_params, mem, count = bench_train(
+                                cfg,
+                                b,
+                                n_repeat,
+                                tdir,
+                                a.flat_optimizer,
+                                a.n_seeds,
+                                sb,
+                                a.compile_only,
+                            )
                     except Exception as e:  # e.g. out of memory: record it, go on
                         failed("train", f"{type(e).__name__}: {e}", **key)
                         continue
@@ -546,9 +567,12 @@ def main(argv=None):
                     continue
                 for b in infer_batches:
                     key = dict(policy=name, condition=cond, dtype=dtype, batch=b)
+                    if a.conv_matmul:
+                        key["conv"] = "matmul"
                     print(f"{name} {cond} {dtype} infer batch {b}: compiling...", flush=True)
                     try:
-                        t, flops, count = bench_infer(cfg, b, n_repeat)
+                        with convolutions_as_matmuls(a.conv_matmul):
+                            t, flops, count = bench_infer(cfg, b, n_repeat)
                     except Exception as e:  # e.g. out of memory: record it, go on
                         failed("infer", f"{type(e).__name__}: {e}", **key)
                         continue
@@ -564,7 +588,7 @@ def main(argv=None):
                             name,
                             cond,
                             dtype,
-                            "infer",
+                            "infer/conv_matmul" if a.conv_matmul else "infer",
                             b,
                             ms,
                             0.0,
@@ -575,11 +599,8 @@ def main(argv=None):
                             ratio or 0.0,
                         ],
                         dict(
-                            policy=name,
-                            condition=cond,
-                            dtype=dtype,
+                            **key,
                             kind="infer",
-                            batch=b,
                             ms_per_executed_action=per_action,
                             flops=flops,
                             utilization=util,
