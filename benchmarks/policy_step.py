@@ -336,7 +336,7 @@ def main(argv=None):
     p.add_argument(
         "--seed-batching",
         default=vocab.DEFAULT_SEED_BATCHING,
-        help=f"with --n-seeds > 1, comma list of how the seeds are batched, each a row: vmap "
+        help="with --n-seeds > 1, comma list of how the seeds are batched, each a row: vmap "
         "(one vectorized program: a convolution with a kernel per seed becomes a grouped one), "
         "map (the seeds one after another, plain convolutions) or matmul (vmapped, the image "
         "convolutions as patches times kernel: batched matmuls); default "

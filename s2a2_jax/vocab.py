@@ -64,9 +64,8 @@ SeedBatching = Literal["vmap", "map", "matmul"]
 #: policies computed as patches times its kernel: a matmul batched over the seeds,
 #: ``policies.encoders.conv2d`` / ``conv1d``). The same results to float32 rounding.
 SEED_BATCHING: tuple[str, ...] = get_args(SeedBatching)
-#: The default: ``matmul``, the fastest on a GPU (ACT's paper-preset step of 3 seeds of batch 8
-#: on an H200, fp32: 54.5 ms against 116.2 vmapped and 98.9 mapped; on the 2-core CPU, tiny
-#: preset: 49.3 against 51.5 and 73.2 ms; ``docs/performance.md``).
+#: The default: ``matmul``, the fastest measured on a GPU and on the CPU (the figures:
+#: ``docs/performance.md``, "The paper-scale cell").
 DEFAULT_SEED_BATCHING: SeedBatching = "matmul"
 
 
